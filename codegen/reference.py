@@ -1,0 +1,283 @@
+"""robofmu.codegen.reference: the monolithic closed loop (plant + controller as one ODE) and its metrics.
+
+This is the yardstick for every later stage: CVODES (BDF, Newton, dense LU) at tight tolerances, or
+fixed-step RK4 on the very same right-hand side.  Signals and metrics are computed from the state
+trajectory with the Blocks' own output Functions.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import tempfile
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from .block import Block
+from .blocks_common import rk4_step
+from .errors import ModelError
+
+JIT_OPTS = {"jit": True, "compiler": "shell", "jit_cleanup": True,
+            "jit_options": {"compiler": "gcc", "flags": ["-O2"], "verbose": False}}
+
+
+@dataclass
+class ClosedLoop:
+    """Plant and controller wired as in the paper: u_ctrl = [q, qd] (plant state), u_plant = tau."""
+
+    plant: Block
+    controller: Block
+    rhs: ca.Function  # (t, X, P) -> Xdot, X = [x_plant, x_ctrl], P = [p_plant, p_ctrl]
+    p_plant: np.ndarray
+    p_ctrl: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return self.plant.options["n"]
+
+    @property
+    def P(self) -> np.ndarray:
+        return np.concatenate([self.p_plant, self.p_ctrl])
+
+    def x0(self) -> np.ndarray:
+        xp0 = np.asarray(self.plant.init(self.p_plant, self.plant.u0())).ravel()
+        xc0 = np.asarray(self.controller.init(self.p_ctrl, xp0[: 2 * self.n])).ravel()
+        return np.concatenate([xp0, xc0])
+
+
+def closed_loop(plant: Block, controller: Block, p_plant=None, p_ctrl=None) -> ClosedLoop:
+    n = plant.options["n"]
+    if controller.options["n"] != n:
+        raise ModelError("controller.n", controller.options["n"], f"plant has {n} joints")
+    t = ca.MX.sym("t")
+    X = ca.MX.sym("X", plant.nx + controller.nx)
+    pp = ca.MX.sym("pp", plant.np)
+    pc = ca.MX.sym("pc", controller.np)
+    xp, xc = X[: plant.nx], X[plant.nx :]
+    tau = controller.output(t, xc, xp[: 2 * n], pc)[:n]
+    xdot = ca.vertcat(plant.deriv(t, xp, tau, pp), controller.deriv(t, xc, xp[: 2 * n], pc))
+    P = ca.MX.sym("P", plant.np + controller.np)
+    f = ca.Function("cl_rhs0", [t, X, pp, pc], [xdot])
+    rhs = ca.Function("cl_rhs", [t, X, P], [f(t, X, P[: plant.np], P[plant.np :])], ["t", "X", "P"], ["Xdot"])
+    p_plant = plant.p0() if p_plant is None else np.asarray(p_plant, dtype=float)
+    p_ctrl = controller.p0() if p_ctrl is None else np.asarray(p_ctrl, dtype=float)
+    return ClosedLoop(plant, controller, rhs, p_plant, p_ctrl)
+
+
+@dataclass
+class Trajectory:
+    t: np.ndarray  # (K,)
+    X: np.ndarray  # (K, nx)
+    method: str
+    stats: dict = field(default_factory=dict)
+    complete: bool = True
+    message: str = ""
+
+
+def output_grid(t_end: float, dt_out: float) -> np.ndarray:
+    if not (t_end > 0 and math.isfinite(t_end)):
+        raise ModelError("t_end", t_end, "must be a finite time > 0")
+    if not (dt_out > 0 and math.isfinite(dt_out)):
+        raise ModelError("dt_out", dt_out, "must be > 0")
+    k = int(round(t_end / dt_out))
+    if abs(k * dt_out - t_end) > 1e-9 * max(1.0, t_end):
+        raise ModelError("dt_out", dt_out, f"must divide t_end = {t_end}")
+    return np.arange(k + 1) * dt_out
+
+
+def simulate_cvodes(cl: ClosedLoop, t_end: float = 40.0, dt_out: float = 1e-3, rtol: float = 1e-10,
+                    atol: float = 1e-12, max_steps: int = 10**8) -> Trajectory:
+    """CVODES (BDF + Newton with dense LU) on the expanded (SX) right-hand side."""
+    grid = output_grid(t_end, dt_out)
+    nX = cl.plant.nx + cl.controller.nx
+    t = ca.SX.sym("t")
+    X = ca.SX.sym("X", nX)
+    P = ca.SX.sym("P", cl.P.size)
+    rhs = cl.rhs.expand()(t, X, P)
+    opts = {"reltol": rtol, "abstol": atol, "max_num_steps": max_steps, "linear_solver": "lapacklu"}
+    integ = ca.integrator("reference", "cvodes", {"x": X, "t": t, "p": P, "ode": rhs}, 0.0, grid[1:], opts)
+    x0 = cl.x0()
+    res = integ(x0=x0, p=cl.P)
+    Xs = np.vstack([x0, np.asarray(res["xf"]).T])
+    st = integ.stats()
+    return Trajectory(grid, Xs, f"cvodes(rtol={rtol:g}, atol={atol:g})",
+                      {k: st[k] for k in ("nsteps", "nfevals", "netfails", "nniters") if k in st})
+
+
+def rk4_closed_loop(cl: ClosedLoop, h: float, steps_per_call: int, jit: bool = True) -> ca.Function:
+    """(t, X, P) -> X after `steps_per_call` RK4 steps of size h, compiled if jit."""
+    u = ca.MX.sym("u", 0)
+    t = ca.MX.sym("t")
+    X = ca.MX.sym("X", cl.rhs.size1_in(1))
+    P = ca.MX.sym("P", cl.rhs.size1_in(2))
+    deriv = ca.Function("cl_deriv", [t, X, u, P], [cl.rhs(t, X, P)])
+    step = rk4_step(deriv, steps_per_call, "cl_rk4")
+    return ca.Function("cl_rk4_chunk", [t, X, P], [step(t, h * steps_per_call, X, u, P)], JIT_OPTS if jit else {})
+
+
+def simulate_rk4(cl: ClosedLoop, h: float, t_end: float = 40.0, dt_out: float = 1e-3, jit: bool = True,
+                 bound: float = 1e8) -> Trajectory:
+    """Fixed-step classic RK4 with step h (dt_out must be a multiple of h).  Stops at divergence."""
+    grid = output_grid(t_end, dt_out)
+    m = int(round(dt_out / h))
+    if m < 1 or abs(m * h - dt_out) > 1e-9 * dt_out:
+        raise ModelError("h", h, f"RK4 step must divide the output step {dt_out}")
+    chunk = rk4_closed_loop(cl, h, m, jit)
+    X = np.empty((grid.size, cl.rhs.size1_in(1)))
+    X[0] = cl.x0()
+    P = cl.P
+    for k in range(1, grid.size):
+        X[k] = np.asarray(chunk(grid[k - 1], X[k - 1], P)).ravel()
+        if not np.all(np.isfinite(X[k])) or np.max(np.abs(X[k])) > bound:
+            return Trajectory(grid[: k + 1], X[: k + 1], f"rk4(h={h:g})", {"steps": k * m}, False,
+                              f"diverged at t = {grid[k]:g} s")
+    return Trajectory(grid, X, f"rk4(h={h:g})", {"steps": (grid.size - 1) * m})
+
+
+# ---------------------------------------------------------------------------------------------
+# signals and metrics
+
+
+def _eval_map(f: ca.Function, *cols):
+    """Evaluate f column-wise over samples (each arg: (K, m) array or a constant vector)."""
+    K = max(c.shape[0] for c in cols if isinstance(c, np.ndarray) and c.ndim == 2)
+    fm = f.map(K)
+    args = [c.T if (isinstance(c, np.ndarray) and c.ndim == 2) else c for c in cols]
+    out = fm(*args)
+    return np.asarray(out).T
+
+
+def closed_loop_signals(cl: ClosedLoop, traj: Trajectory) -> dict[str, np.ndarray]:
+    """Named (K, n) arrays: q, qd, xd, z1, tau, omega, omega_hat, W_norm, eps (where they exist)."""
+    n = cl.n
+    pl, co = cl.plant, cl.controller
+    Xp, Xc = traj.X[:, : pl.nx], traj.X[:, pl.nx :]
+    T = traj.t[:, None]
+    yc = _eval_map(co.output.expand() if _expandable(co.output) else co.output, T, Xc, Xp[:, : 2 * n], cl.p_ctrl)
+    tau = yc[:, :n]
+    yp = _eval_map(pl.output, T, Xp, tau, cl.p_plant)
+    sig: dict[str, np.ndarray] = {"time": traj.t}
+    ysl, psl = co.yslices(), pl.yslices()
+    sig["q"], sig["qd"] = Xp[:, :n], Xp[:, n : 2 * n]
+    for key in ("xd", "xd_dot", "z1", "z2", "tau", "alpha", "alpha_dot", "S1", "nn", "W_norm", "omega_hat"):
+        if key in ysl:
+            sig[key] = yc[:, ysl[key]]
+    tau_f, tau_bias = yp[:, psl["tau_f"]], yp[:, psl["tau_bias"]]
+    sig["tau_f"] = tau_f
+    if "nn" in sig:
+        # eq. (19) made exact: M x2' = tau - W^T S + omega  =>  omega = W^T S - J^T f - (C qd + G)
+        sig["omega"] = sig["nn"] - tau_f - tau_bias
+        sig["eps"] = approximation_error(cl, sig)
+    return sig
+
+
+def _expandable(f: ca.Function) -> bool:
+    try:
+        f.expand()
+        return True
+    except RuntimeError:
+        return False
+
+
+def approximation_error(cl: ClosedLoop, sig: dict) -> np.ndarray:
+    """What the network should output minus what it does, with the plant's true model.
+
+    proposed (eq. 17): target C(x1, x2) alpha + G(x1);  comparison (ref. [6]): M alpha' + C alpha + G.
+    """
+    fns = cl.plant.arm_functions
+    n = cl.n
+    pa = cl.p_plant[: 4 * n + 1]
+    q, qd, a, ad = sig["q"], sig["qd"], sig["alpha"], sig["alpha_dot"]
+    qs, qds, als, ads = (ca.SX.sym(s, n) for s in ("q", "qd", "a", "ad"))
+    target = fns.coriolis(qs, qds, pa) @ als + fns.gravity(qs, pa)
+    if cl.controller.options["kind"] == "comparison":
+        target = target + fns.mass_matrix(qs, pa) @ ads
+    f = ca.Function("nn_target", [qs, qds, als, ads], [target])
+    return _eval_map(f, q, qd, a, ad) - sig["nn"]
+
+
+def _window(t, a, t0, t1):
+    sel = (t >= t0 - 1e-12) & (t <= t1 + 1e-12)
+    return a[sel]
+
+
+def summary_metrics(sig: dict, settle_tol: float = 1e-4) -> dict:
+    """The metrics of issue 2: steady-state error, RMS, peak torque, observer error, settling time."""
+    t = sig["time"]
+    z1 = sig["z1"]
+    n = z1.shape[1]
+    end = float(t[-1])
+    out = {
+        "t_end": end,
+        "max_abs_z1_30_40": np.max(np.abs(_window(t, z1, 30.0, 40.0)), axis=0).tolist() if end >= 40 - 1e-9 else None,
+        "rms_z1_20_40": np.sqrt(np.mean(_window(t, z1, 20.0, 40.0) ** 2, axis=0)).tolist() if end >= 40 - 1e-9 else None,
+        "peak_abs_tau_0_0.1": np.max(np.abs(_window(t, sig["tau"], 0.0, 0.1)), axis=0).tolist(),
+        "final_z1": z1[-1].tolist(),
+    }
+    if "omega_hat" in sig:
+        obs = {}
+        for tt in (0.5, 1.0):
+            k = int(np.argmin(np.abs(t - tt)))
+            obs[f"{tt:g}"] = np.abs(sig["omega"][k] - sig["omega_hat"][k]).tolist()
+        out["observer_error_abs"] = obs
+    settle = []
+    for j in range(n):
+        above = np.nonzero(np.abs(z1[:, j]) >= settle_tol)[0]
+        if above.size == 0:
+            settle.append(0.0)
+        elif above[-1] == t.size - 1:
+            settle.append(None)  # never stays below the tolerance
+        else:
+            settle.append(float(t[above[-1] + 1]))
+    out["settling_time_1e-4"] = settle
+    return out
+
+
+def write_results(out_dir: str, sig: dict, summary: dict) -> None:
+    """results.csv and summary.json, each written to a temporary name and renamed (no half files)."""
+    os.makedirs(out_dir, exist_ok=True)
+    cols, data = ["time"], [sig["time"][:, None]]
+    order = ("q", "qd", "xd", "xd_dot", "z1", "z2", "tau", "omega", "omega_hat", "W_norm", "nn", "eps")
+    for key in order:
+        if key in sig:
+            a = sig[key]
+            cols += [f"{key}[{j + 1}]" for j in range(a.shape[1])]
+            data.append(a)
+    table = np.hstack(data)
+    _atomic_write(os.path.join(out_dir, "results.csv"), lambda fh: _write_csv(fh, cols, table))
+    _atomic_write(os.path.join(out_dir, "summary.json"), lambda fh: json.dump(summary, fh, indent=2))
+
+
+def _write_csv(fh, cols, table):
+    w = csv.writer(fh)
+    w.writerow(cols)
+    for row in table:
+        w.writerow([repr(float(v)) for v in row])
+
+
+def _atomic_write(path, writer):
+    d = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=os.path.basename(path))
+    try:
+        with os.fdopen(fd, "w", newline="") as fh:
+            writer(fh)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def read_results(path: str) -> dict[str, np.ndarray]:
+    """results.csv -> {"time": (K,), "q": (K, n), ...} (vectors regrouped by name)."""
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    head, arr = rows[0], np.array(rows[1:], dtype=float)
+    out: dict[str, list] = {}
+    for j, name in enumerate(head):
+        base = name.split("[")[0]
+        out.setdefault(base, []).append(arr[:, j])
+    return {k: (v[0] if k == "time" else np.column_stack(v)) for k, v in out.items()}
