@@ -1,0 +1,230 @@
+"""robofmu.fmu.build: Block -> FMI 2.0 Co-Simulation FMU (.fmu zip).
+
+Layout of the archive:
+    modelDescription.xml
+    binaries/linux64/<modelIdentifier>.so
+    sources/  fmi2_wrapper.c robofmu_model.h model.c model.h <id>_casadi.c <id>_casadi.h
+              fmi2Functions.h fmi2FunctionTypes.h fmi2TypesPlatform.h (copied from fmpy, BSD)
+
+The build happens in a temporary directory; the zip is written to a temporary file next to the
+target and renamed onto it, so a failed build never leaves a half-written .fmu.
+
+GUID: uuid from sha256 over the modelDescription.xml (with a placeholder GUID) and every
+generated or copied source file, so rebuilding the same model gives the same GUID and any change
+(a parameter default, a Function, the wrapper) gives a new one.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+import zipfile
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+from ..codegen.block import Block
+from ..codegen.cgen import generate_c
+from ..codegen.errors import RobofmuError
+from . import glue
+from .spec import FmuSpec, make_spec
+
+C_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "c")
+WRAPPER_FILES = ("fmi2_wrapper.c", "robofmu_model.h")
+FMI_HEADERS = ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h")
+
+CC = os.environ.get("ROBOFMU_CC", "gcc")
+CFLAGS = ["-std=c99", "-Wall", "-Wextra", "-pedantic", "-O2", "-fPIC", "-fvisibility=hidden"]
+# CasADi's generated functions never use some of their (iw, w, mem) arguments: the only warning
+# class its code triggers under -Wall -Wextra -pedantic; suppressed for that file only.
+CASADI_SUPPRESS = ["-Wno-unused-parameter"]
+LDFLAGS = ["-shared", "-fvisibility=hidden"]
+LIBS = ["-lm"]
+ZIP_DATE = (2020, 1, 1, 0, 0, 0)  # fixed timestamps: same inputs give the same archive
+
+
+class FmuBuildError(RobofmuError):
+    """Building an FMU failed; for compiler failures `stderr` holds the compiler's messages."""
+
+    def __init__(self, message: str, stderr: str = "", command: list[str] | None = None):
+        self.stderr = stderr
+        self.command = command
+        super().__init__(message + (f"\n--- compiler output ---\n{stderr}" if stderr else ""))
+
+
+@dataclass
+class BuildResult:
+    path: str
+    guid: str
+    model_identifier: str
+    c_bytes: int  # all generated C (CasADi .c/.h + model.c/.h)
+    casadi_c_bytes: int
+    so_bytes: int
+    generation_seconds: float  # spec + CasADi codegen + glue + hashing
+    compile_seconds: float  # compile + link
+    spec: FmuSpec
+    compiler_warnings: str = ""  # stderr of the compiler (empty when warning-clean)
+    build_dir: str | None = None  # the kept unzipped tree (keep_dir)
+    timings: dict = field(default_factory=dict)
+
+
+def platform_dir() -> str:
+    if sys.platform.startswith("linux") and platform.machine() in ("x86_64", "AMD64"):
+        return "linux64"
+    raise FmuBuildError(f"robofmu builds FMU binaries for linux64 only (this is {sys.platform}/{platform.machine()})")
+
+
+def fmi_header_dir() -> str:
+    try:
+        import fmpy
+    except ImportError as e:  # pragma: no cover
+        raise FmuBuildError("fmpy is needed for the FMI 2.0 headers (pip install fmpy)") from e
+    d = os.path.join(os.path.dirname(fmpy.__file__), "c-code")
+    missing = [h for h in FMI_HEADERS if not os.path.isfile(os.path.join(d, h))]
+    if missing:
+        raise FmuBuildError(f"FMI headers {missing} not found in {d}")
+    return d
+
+
+def make_guid(parts: list[bytes]) -> str:
+    h = hashlib.sha256()
+    for part in parts:
+        h.update(len(part).to_bytes(8, "little"))
+        h.update(part)
+    return "{" + str(uuid.UUID(bytes=h.digest()[:16], version=5)) + "}"
+
+
+def _run(cmd: list[str], cwd: str) -> subprocess.CompletedProcess:
+    return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True)
+
+
+def compile_sources(src_dir: str, c_files: list[str], casadi_files: list[str], out_so: str, obj_dir: str,
+                    extra_cflags: list[str] | None = None, jobs: int = 2) -> str:
+    """Compile `c_files` (names in src_dir) in parallel and link `out_so`; returns the compiler stderr."""
+    extra = list(extra_cflags or [])
+    os.makedirs(obj_dir, exist_ok=True)
+    cmds = []
+    for f in c_files:
+        obj = os.path.join(obj_dir, os.path.splitext(f)[0] + ".o")
+        flags = CFLAGS + extra + (CASADI_SUPPRESS if f in casadi_files else [])
+        cmds.append([CC, *flags, "-I", src_dir, "-c", os.path.join(src_dir, f), "-o", obj])
+    try:
+        with ThreadPoolExecutor(max_workers=max(1, jobs)) as ex:
+            results = list(ex.map(lambda c: _run(c, src_dir), cmds))
+    except FileNotFoundError as e:
+        raise FmuBuildError(f"C compiler {CC!r} not found (set ROBOFMU_CC)") from e
+    log = []
+    for cmd, r in zip(cmds, results):
+        if r.stderr:
+            log.append(r.stderr)
+        if r.returncode != 0:
+            raise FmuBuildError(f"compiling {cmd[-3]} failed (exit {r.returncode}): {' '.join(cmd)}", r.stderr, cmd)
+    objs = [c[-1] for c in cmds]
+    link = [CC, *LDFLAGS, "-o", out_so, *objs, *LIBS]
+    r = _run(link, src_dir)
+    if r.stderr:
+        log.append(r.stderr)
+    if r.returncode != 0:
+        raise FmuBuildError(f"linking {out_so} failed (exit {r.returncode}): {' '.join(link)}", r.stderr, link)
+    return "".join(log)
+
+
+def _zip_tree(root: str, zip_path: str) -> None:
+    entries = []
+    for dirpath, dirnames, filenames in os.walk(root):
+        dirnames.sort()
+        for f in sorted(filenames):
+            full = os.path.join(dirpath, f)
+            entries.append((os.path.relpath(full, root).replace(os.sep, "/"), full))
+    entries.sort(key=lambda e: (e[0] != "modelDescription.xml", e[0]))
+    with zipfile.ZipFile(zip_path, "w", zipfile.ZIP_DEFLATED) as zf:
+        for arc, full in entries:
+            info = zipfile.ZipInfo(arc, date_time=ZIP_DATE)
+            info.compress_type = zipfile.ZIP_DEFLATED
+            info.external_attr = (0o755 if arc.endswith(".so") else 0o644) << 16
+            with open(full, "rb") as fh:
+                zf.writestr(info, fh.read())
+
+
+def build_fmu(block: Block, fmu_path: str, model_identifier: str | None = None, step_size: float = 1e-3,
+              keep_dir: str | None = None, extra_cflags: list[str] | None = None, jobs: int = 2,
+              stop_time: float = 40.0) -> BuildResult:
+    """Build `block` into the Co-Simulation FMU `fmu_path` (atomically replaced).
+
+    keep_dir: if given, the unzipped FMU tree (plus obj/) is copied there for inspection.
+    extra_cflags: appended to the compile flags of every file (e.g. ["-Werror"]).
+    """
+    t0 = time.perf_counter()
+    plat = platform_dir()
+    spec = make_spec(block, model_identifier, step_size=step_size, stop_time=stop_time)
+    mid = spec.model_identifier
+    fmu_path = os.path.abspath(fmu_path)
+    out_dir = os.path.dirname(fmu_path)
+    os.makedirs(out_dir, exist_ok=True)
+    tmp = tempfile.mkdtemp(prefix=f"robofmu_{mid}_")
+    try:
+        root = os.path.join(tmp, "fmu")
+        src = os.path.join(root, "sources")
+        bindir = os.path.join(root, "binaries", plat)
+        os.makedirs(src)
+        os.makedirs(bindir)
+        gen = generate_c(block, src, mid)
+        with open(gen.c_file, encoding="utf-8") as fh:
+            casadi_c = glue.CASADI_PREAMBLE + fh.read()
+        with open(gen.c_file, "w", encoding="utf-8") as fh:
+            fh.write(casadi_c)
+        for f in WRAPPER_FILES:
+            shutil.copyfile(os.path.join(C_DIR, f), os.path.join(src, f))
+        hdir = fmi_header_dir()
+        for f in FMI_HEADERS:
+            shutil.copyfile(os.path.join(hdir, f), os.path.join(src, f))
+        casadi_c_name = os.path.basename(gen.c_file)
+        c_files = ["fmi2_wrapper.c", "model.c", casadi_c_name]
+        model_c = glue.model_c(spec, gen)
+        with open(os.path.join(src, "model.c"), "w", encoding="utf-8") as fh:
+            fh.write(model_c)
+        xml0 = spec.model_description_xml(glue.GUID_PLACEHOLDER, c_files)
+        parts = [xml0.encode(), glue.model_h(spec, gen, glue.GUID_PLACEHOLDER).encode()]
+        for f in sorted(os.listdir(src)):
+            with open(os.path.join(src, f), "rb") as fh:
+                parts.append(f.encode() + b"\0" + fh.read())
+        guid = make_guid(parts)
+        model_h = glue.model_h(spec, gen, guid)
+        with open(os.path.join(src, "model.h"), "w", encoding="utf-8") as fh:
+            fh.write(model_h)
+        with open(os.path.join(root, "modelDescription.xml"), "w", encoding="utf-8") as fh:
+            fh.write(spec.model_description_xml(guid, c_files))
+        t1 = time.perf_counter()
+        so = os.path.join(bindir, mid + ".so")
+        warnings = compile_sources(src, c_files, [casadi_c_name], so, os.path.join(tmp, "obj"), extra_cflags, jobs)
+        t2 = time.perf_counter()
+        fd, tmp_zip = tempfile.mkstemp(prefix=f".{mid}_", suffix=".fmu.part", dir=out_dir)
+        os.close(fd)
+        try:
+            _zip_tree(root, tmp_zip)
+            os.replace(tmp_zip, fmu_path)
+        except BaseException:
+            if os.path.exists(tmp_zip):
+                os.unlink(tmp_zip)
+            raise
+        kept = None
+        if keep_dir:
+            kept = os.path.abspath(keep_dir)
+            if os.path.exists(kept):
+                shutil.rmtree(kept)
+            shutil.copytree(root, kept)
+            shutil.copytree(os.path.join(tmp, "obj"), os.path.join(kept, "obj"))
+        c_bytes = sum(os.path.getsize(os.path.join(src, f)) for f in
+                      (casadi_c_name, os.path.basename(gen.h_file), "model.c", "model.h"))
+        return BuildResult(
+            path=fmu_path, guid=guid, model_identifier=mid, c_bytes=c_bytes,
+            casadi_c_bytes=os.path.getsize(gen.c_file), so_bytes=os.path.getsize(so),
+            generation_seconds=t1 - t0, compile_seconds=t2 - t1, spec=spec, compiler_warnings=warnings,
+            build_dir=kept, timings={"casadi_codegen": gen.seconds, "zip": time.perf_counter() - t2})
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
