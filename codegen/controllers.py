@@ -54,7 +54,7 @@ class ControllerConfig:
     observer_gain: tuple = (100.0, 10.0)  # L0 in l(x) = diag(L0) M^-1, paper: diag(0.01, 0.1)^-1
     eps_bar: tuple = (0.0, 0.0)
     f_bar: tuple = (2.0, 2.5)  # comparison: bound on |f| per channel (paper's f: |f1| <= 2, |f2| <= 2.5)
-    boundary_layer: float = 0.0  # comparison: 0 = sgn(z2); > 0: sat(z2 / boundary_layer)
+    boundary_layer: float = 0.01  # comparison: 0 = sgn(z2); > 0: sat(z2 / boundary_layer) (docs/model.md)
     network: dict | None = None  # centre layout, see rbf.make_centres; None = 2-level lattice on [-1, 1]
     substeps: int = 1  # RK4 substeps per communication step in `step`
 
