@@ -281,3 +281,59 @@ def read_results(path: str) -> dict[str, np.ndarray]:
         base = name.split("[")[0]
         out.setdefault(base, []).append(arr[:, j])
     return {k: (v[0] if k == "time" else np.column_stack(v)) for k, v in out.items()}
+
+
+# ---------------------------------------------------------------------------------------------
+# stability of fixed-step RK4 on the closed loop
+
+
+def stiffest_eigenvalue(cl: ClosedLoop, traj: Trajectory | None = None, samples: int = 20) -> complex:
+    """The closed-loop Jacobian eigenvalue of largest modulus, at x0 or along `traj`."""
+    t = ca.SX.sym("t")
+    X = ca.SX.sym("X", cl.rhs.size1_in(1))
+    P = ca.SX.sym("P", cl.P.size)
+    jac = ca.Function("cl_jac", [t, X, P], [ca.jacobian(cl.rhs.expand()(t, X, P), X)])
+    points = [(0.0, cl.x0())]
+    if traj is not None:
+        idx = np.linspace(0, traj.t.size - 1, samples).astype(int)
+        points = [(float(traj.t[i]), traj.X[i]) for i in idx]
+    worst = 0j
+    for tt, xx in points:
+        ev = np.linalg.eigvals(np.asarray(jac(tt, xx, cl.P)))
+        e = ev[np.argmax(np.abs(ev))]
+        if abs(e) > abs(worst):
+            worst = complex(e)
+    return worst
+
+
+RK4_REAL_AXIS_LIMIT = 2.785293563405282  # |lambda h| where RK4's stability region meets the negative real axis
+
+
+def rk4_stability_limit(cl: ClosedLoop, t_end: float = 10.0, h_lo: float = 1e-4, h_hi: float = 5e-3,
+                        tol: float = 0.01, z1_bound: float = 1e-3) -> tuple[float, list]:
+    """Largest RK4 step (bisection, relative resolution `tol`) for which the closed loop stays bounded
+    and still tracks (max |z1| over the last quarter below `z1_bound`).  Returns (h, trials)."""
+    trials = []
+
+    def ok(h):
+        k = max(1, int(round(t_end / h)))
+        hh = t_end / k
+        tr = simulate_rk4(cl, hh, t_end, dt_out=hh)
+        good = tr.complete
+        if good:
+            z1 = closed_loop_signals(cl, tr)["z1"]
+            good = bool(np.max(np.abs(z1[int(0.75 * z1.shape[0]) :])) < z1_bound)
+        trials.append((hh, good))
+        return good, hh
+
+    good_lo, h_lo = ok(h_lo)
+    if not good_lo:
+        raise ModelError("h_lo", h_lo, "the closed loop is not stable even at the smallest step tried")
+    while (h_hi - h_lo) / h_lo > tol:
+        mid = 0.5 * (h_lo + h_hi)
+        good, hh = ok(mid)
+        if good:
+            h_lo = hh
+        else:
+            h_hi = hh
+    return h_lo, trials

@@ -1,0 +1,206 @@
+"""Symbolic layer: each controller Block implements the paper's equations, checked independently."""
+import casadi as ca
+import numpy as np
+import pytest
+
+from robofmu.codegen.controllers import KINDS, controller_block, controller_config
+from robofmu.codegen.dynamics import build_arm_functions
+from robofmu.codegen.errors import ModelError
+from robofmu.codegen.plant import plant_block
+from robofmu.codegen.rbf import make_centres
+from robofmu.codegen.robot import paper_arm
+
+from closed_form_2link import model as closed_form
+
+RNG = np.random.default_rng(7)
+
+
+@pytest.fixture(scope="module")
+def blocks():
+    return {k: controller_block(controller_config(k)) for k in KINDS}
+
+
+def _random_point(b):
+    """A random controller state (non-zero weights), measurement, time and the default parameters."""
+    x = RNG.normal(scale=0.3, size=b.nx)
+    u = np.concatenate([RNG.uniform(-0.5, 0.5, 2), RNG.uniform(-1, 1, 2)])
+    return float(RNG.uniform(0, 40)), x, u, b.p0()
+
+
+def _y(b, t, x, u, p):
+    y = np.asarray(b.output(t, x, u, p)).ravel()
+    return {k: y[s] for k, s in b.yslices().items()}
+
+
+def _paper_M(q):
+    arm = paper_arm()
+    L1, L2 = arm.links
+    return closed_form(q, np.zeros(2), L1.mass, L2.mass, L1.length, L2.length, L1.com, L2.com, L1.inertia, L2.inertia, arm.gravity)
+
+
+def _rbf_numpy(Z, eta):
+    mu = make_centres(8)
+    return np.exp(-np.sum((Z[:, None] - mu) ** 2, axis=0) / eta**2)
+
+
+def test_default_centres_are_the_2_level_lattice():
+    mu = make_centres(8)
+    assert mu.shape == (8, 256)
+    assert set(np.unique(mu)) == {-1.0, 1.0}
+    assert len({tuple(c) for c in mu.T}) == 256
+
+
+def test_proposed_torque_is_eq_27(blocks):
+    b = blocks["proposed"]
+    sl = b.xslices()
+    for _ in range(5):
+        t, x, u, p = _random_point(b)
+        y = _y(b, t, x, u, p)
+        q, qd = u[:2], u[2:]
+        xd = np.array([0.14 * np.sin(0.5 * t), 0.14 * np.cos(0.5 * t)])
+        xdd = np.array([0.07 * np.cos(0.5 * t), -0.07 * np.sin(0.5 * t)])
+        xddd = np.array([-0.035 * np.sin(0.5 * t), -0.035 * np.cos(0.5 * t)])
+        K1, K2, Ks = 30.0, 30.0, 5.0
+        z1 = q - xd
+        xi = x[sl["xi"]]
+        S1 = z1 + K1 * xi
+        alpha = -K1 * z1 - Ks * S1 + xdd
+        alpha_d = -K1 * (qd - xdd) - Ks * (qd - xdd + K1 * z1) + xddd
+        z2 = qd - alpha
+        W = x[sl["W"]].reshape(256, 2, order="F")
+        S = _rbf_numpy(np.concatenate([q, qd, alpha, alpha_d]), 10.0)
+        omega_hat = x[sl["gamma_obs"]] + np.array([100.0, 10.0]) * qd
+        M = _paper_M(q)[0]
+        tau = -S1 - K2 * z2 + W.T @ S + M @ alpha_d - omega_hat
+        assert np.allclose(y["tau"], tau, rtol=1e-12, atol=1e-12)
+        assert np.allclose(y["omega_hat"], omega_hat, rtol=1e-13)
+        # adaptive law (18) and the observer (24)
+        xdot = np.asarray(b.deriv(t, x, u, p)).ravel()
+        Wd = -0.1 * (np.outer(S, z2) + 0.2 * W)
+        assert np.allclose(xdot[sl["W"]], Wd.ravel(order="F"), rtol=1e-12, atol=1e-14)
+        l = np.diag([100.0, 10.0]) @ np.linalg.inv(M)
+        assert np.allclose(xdot[sl["gamma_obs"]], l @ (W.T @ S + 0.0 - tau - omega_hat), rtol=1e-10, atol=1e-10)
+        assert np.allclose(xdot[sl["xi"]], z1)
+
+
+def test_comparison_torque_is_section_4_formula(blocks):
+    b = blocks["comparison"]
+    arm = paper_arm()
+    L1, L2 = arm.links
+    for _ in range(5):
+        t, x, u, p = _random_point(b)
+        y = _y(b, t, x, u, p)
+        q, qd = u[:2], u[2:]
+        z1 = q - np.array([0.14 * np.sin(0.5 * t), 0.14 * np.cos(0.5 * t)])
+        alpha = -30.0 * z1 + np.array([0.07 * np.cos(0.5 * t), -0.07 * np.sin(0.5 * t)])
+        z2 = qd - alpha
+        J = closed_form(q, qd, L1.mass, L2.mass, L1.length, L2.length, L1.com, L2.com, L1.inertia, L2.inertia, arm.gravity)[3]
+        W = x.reshape(256, 2, order="F")
+        ad = y["alpha_dot"]
+        S = _rbf_numpy(np.concatenate([q, qd, alpha, ad]), 10.0)
+        sat = np.clip(z2 / 0.01, -1, 1)
+        tau = -z1 - 30.0 * z2 - sat * (J.T @ np.array([2.0, 2.5])) + W.T @ S
+        assert np.allclose(y["tau"], tau, rtol=1e-12, atol=1e-12)
+
+
+def test_comparison_without_boundary_layer_uses_sign():
+    b = controller_block(controller_config("comparison", boundary_layer=0.0))
+    t, x, u, p = _random_point(b)
+    y = _y(b, t, x, u, p)
+    b2 = controller_block(controller_config("comparison", boundary_layer=1e-9))
+    y2 = _y(b2, t, x, u, b2.p0())
+    assert np.allclose(y["tau"], y2["tau"], rtol=1e-12)  # sat(z2/1e-9) == sgn(z2) away from 0
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_alpha_dot_is_the_exact_time_derivative(blocks, kind):
+    """alpha' == d alpha/dq qd + d alpha/dxi z1 + d alpha/dt, by AD of the output Function."""
+    b = blocks[kind]
+    t, x, u, p = _random_point(b)
+    ts, xs, qs, qds = ca.MX.sym("t"), ca.MX.sym("x", b.nx), ca.MX.sym("q", 2), ca.MX.sym("qd", 2)
+    us = ca.vertcat(qs, qds)
+    ysym = b.output(ts, xs, us, p)
+    sl = b.yslices()
+    alpha = ysym[sl["alpha"]]
+    xdot_c = b.deriv(ts, xs, us, p)
+    # alpha is a function of (q, xi, t) only: the measured velocity does not enter it, so its
+    # derivative needs no acceleration
+    assert ca.depends_on(alpha, qs) and not ca.depends_on(alpha, qds)
+    dalpha = ca.jtimes(alpha, ts, ca.DM.ones(1)) + ca.jtimes(alpha, xs, xdot_c) + ca.jtimes(alpha, qs, qds)
+    f = ca.Function("chk", [ts, xs, qs, qds], [dalpha, ysym[sl["alpha_dot"]]])
+    a, b_ = (np.asarray(v).ravel() for v in f(t, x, u[:2], u[2:]))
+    assert np.allclose(a, b_, rtol=1e-12, atol=1e-12)
+
+
+def test_observer_equals_acceleration_based_form_20(blocks):
+    """d omega_hat/dt of the acceleration-free observer (24) equals (20) with the true acceleration."""
+    b = blocks["proposed"]
+    plant = plant_block(paper_arm())
+    t, x, u, p = _random_point(b)
+    ts, xs, us = ca.MX.sym("t"), ca.MX.sym("x", b.nx), ca.MX.sym("u", 4)
+    sl = b.yslices()
+    ysym = b.output(ts, xs, us, p)
+    tau = ysym[sl["tau"]]
+    qdd = plant.deriv(ts, us, tau, plant.p0())[2:]
+    omega_hat = ysym[sl["omega_hat"]]
+    d_omega_hat = ca.jtimes(omega_hat, ts, ca.DM.ones(1)) + ca.jtimes(omega_hat, xs, b.deriv(ts, xs, us, p)) + ca.jtimes(omega_hat, us, ca.vertcat(us[2:], qdd))
+    fns = build_arm_functions(2)
+    pa = paper_arm().parameter_vector()
+    M = fns.mass_matrix(us[:2], pa)
+    l = ca.diag(ca.DM([100.0, 10.0])) @ ca.inv(M)
+    rhs20 = l @ (M @ qdd + ysym[sl["nn"]] + 0.0 - tau - omega_hat)
+    f = ca.Function("chk", [ts, xs, us], [d_omega_hat, rhs20])
+    a, c = (np.asarray(v).ravel() for v in f(t, x, u))
+    assert np.allclose(a, c, rtol=1e-10, atol=1e-9)
+    assert np.max(np.abs(a)) > 1.0
+
+
+def test_init_sets_omega_hat0_and_weights():
+    b = controller_block(controller_config("proposed"))
+    W0 = RNG.normal(size=(256, 2))
+    p = b.params_with(W0=W0.ravel(order="F"), omega_hat0=[0.3, -0.2], xi0=[0.01, 0.02])
+    u = np.array([0.1, 0.2, 0.5, -0.4])
+    x0 = np.asarray(b.init(p, u)).ravel()
+    y = _y(b, 0.0, x0, u, p)
+    assert np.allclose(y["omega_hat"], [0.3, -0.2], rtol=1e-14)
+    assert np.allclose(x0[b.xslices()["W"]], W0.ravel(order="F"))
+    assert np.allclose(y["W_norm"], np.linalg.norm(W0, axis=0))
+
+
+def test_model_based_is_eq_13(blocks):
+    b = blocks["model-based"]
+    t, x, u, p = _random_point(b)
+    y = _y(b, t, x, u, p)
+    arm = paper_arm()
+    L1, L2 = arm.links
+    q, qd = u[:2], u[2:]
+    M, C, G, J = closed_form(q, qd, L1.mass, L2.mass, L1.length, L2.length, L1.com, L2.com, L1.inertia, L2.inertia, arm.gravity)
+    f = np.array([np.sin(t) + 1, 2 * np.cos(t) + 0.5])
+    tau = -y["S1"] - 30 * y["z2"] + J.T @ f + C @ y["alpha"] + G + M @ y["alpha_dot"]
+    assert np.allclose(y["tau"], tau, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("kw, field", [
+    ({"K1": [30.0, -1.0]}, "K1"),
+    ({"K2": [[30.0, 1.0], [1.0, 30.0]]}, "K2"),
+    ({"Ks": [5.0, 5.0, 5.0]}, "Ks"),
+    ({"eta": 0.0}, "eta"),
+    ({"gamma": [0.1, float("nan")]}, "gamma"),
+    ({"sigma": -0.1}, "sigma"),
+    ({"wobble": 1}, "controller.wobble"),
+])
+def test_bad_controller_settings_fail_naming_the_field(kw, field):
+    with pytest.raises(ModelError) as e:
+        controller_config("proposed", **kw)
+    assert e.value.field == field
+
+
+def test_unknown_controller_and_wrong_sized_parameter():
+    with pytest.raises(ModelError, match="unknown controller"):
+        controller_config("pid")
+    b = controller_block(controller_config("proposed"))
+    with pytest.raises(ModelError, match="K1") as e:
+        b.params_with(K1=[1.0, 2.0, 3.0])
+    assert "expected 2 values" in str(e.value)
+    with pytest.raises(ModelError, match="unknown parameter"):
+        b.params_with(K9=1.0)
