@@ -76,8 +76,9 @@ def _cmd_run(args) -> int:
     from .scenario import run_scenario, signals_for_figures
 
     result = run_scenario(args.scenario, args.out, progress=not args.quiet)
-    if not args.no_plots:
-        paper_figures(signals_for_figures(result), args.out)
+    if not args.no_plots and "paper" in result.scenario.plots:
+        paths = paper_figures(signals_for_figures(result), args.out)
+        print(f"figures: {len(paths)} PNG in {args.out}")
     return 0 if result.complete else 1
 
 
