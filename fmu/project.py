@@ -1,0 +1,351 @@
+"""robofmu.fmu.project: the paper's three FMUs (plant, proposed and comparison controller) in one call.
+
+    build_all(out_dir, config_path=None)  -> {"plant": BuildResult, "controller_proposed": ..., "controller_comparison": ...}
+        writes out_dir/plant.fmu, out_dir/controller_proposed.fmu, out_dir/controller_comparison.fmu and
+        out_dir/build.json (guid, sizes, timings per FMU and the build configuration itself).
+    verify_all(out_dir, config_path=None) -> [VerifyReport, ...]
+        rebuilds the Blocks from the configuration recorded in build.json (or from config_path) and runs
+        verify_fmu on each FMU.
+
+The configuration (the paper preset when config_path is None, else a TOML file in the codegen/config.py
+format) is parsed and every value checked *before* anything is written, so a bad value raises
+ModelError naming `section.key` and no C is generated.
+
+The three builds run in worker processes (fork; each builds its Block from the configuration and
+calls build_fmu), `jobs` of them at a time, each compiling with one gcc job.  CasADi's Python
+bindings release the GIL, so CasADi is never called from two threads of one process.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing as mp
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+from ..codegen.config import BuildConfig, config_from_dict, load_config
+from ..codegen.errors import ModelError, RobofmuError
+from .build import CC, CFLAGS, BuildResult, FmuBuildError, build_fmu
+from .verify import VerifyError, VerifyReport, format_report, verify_fmu
+
+BUILD_JSON = "build.json"
+FORMAT = "robofmu-build/1"
+
+# FMU file stem (= modelIdentifier) -> how its Block is made from a BuildConfig
+FMUS: dict[str, tuple[str, str | None]] = {
+    "plant": ("plant", None),
+    "controller_proposed": ("controller", "proposed"),
+    "controller_comparison": ("controller", "comparison"),
+}
+
+
+# Appended to build.CFLAGS (-O2 ...) for the paper FMUs: -O3 (loop vectorization of the 256-node RBF
+# loops and the 512-element weight updates) makes a controller doStep ~1.6x faster for +0.2 s of gcc
+# and stays bit-identical to CasADi (ISO C mode: no FMA contraction, no reassociation); see docs/fmu.md.
+PAPER_CFLAGS = ["-O3"]
+
+
+class ProjectError(RobofmuError):
+    """build.json is missing or does not describe the FMUs in the directory."""
+
+
+# --------------------------------------------------------------------------------------------
+# configuration
+# --------------------------------------------------------------------------------------------
+
+def read_config(config_path: str | None) -> tuple[dict, BuildConfig]:
+    """(raw TOML table, checked BuildConfig); None gives the paper preset ({})."""
+    if config_path is None:
+        return {}, load_config(None)
+    cfg = load_config(config_path)  # raises ModelError for a missing file, bad TOML or any bad value
+    from ..codegen.config import tomllib
+
+    with open(config_path, "rb") as fh:
+        raw = tomllib.load(fh)
+    _json_check(raw, str(config_path))
+    return raw, cfg
+
+
+def _json_check(raw, where: str) -> None:
+    try:
+        json.dumps(raw)
+    except TypeError as e:  # TOML dates/times: not a model value anywhere
+        raise ModelError(where, "TOML value", f"cannot be recorded in {BUILD_JSON}: {e}") from None
+
+
+def make_block(cfg: BuildConfig, stem: str):
+    what, kind = FMUS[stem]
+    return cfg.plant_block(name=stem) if what == "plant" else cfg.controller_block(kind, name=stem)
+
+
+def blocks_from_config(raw: dict, where: str = "config") -> dict:
+    cfg = config_from_dict(raw, where=where)
+    return {stem: make_block(cfg, stem) for stem in FMUS}
+
+
+# --------------------------------------------------------------------------------------------
+# build
+# --------------------------------------------------------------------------------------------
+
+def _build_worker(raw: dict, stem: str, fmu_path: str, step_size: float, cc_jobs: int, extra_cflags):
+    """_build_one in a worker process: robofmu errors come back as data (their constructors do not
+    unpickle), and are raised again in the parent by _unwrap."""
+    try:
+        return "ok", _build_one(raw, stem, fmu_path, step_size, cc_jobs, extra_cflags)
+    except FmuBuildError as e:
+        return "FmuBuildError", (str(e).split("\n--- compiler output ---")[0], e.stderr, e.command)
+    except RobofmuError as e:
+        return "RobofmuError", (f"{type(e).__name__}: {e}",)
+
+
+def _unwrap(stem: str, out):
+    kind, val = out
+    if kind == "ok":
+        return val
+    if kind == "FmuBuildError":
+        raise FmuBuildError(f"{stem}: {val[0]}", val[1], val[2])
+    raise ProjectError(f"building {stem}: {val[0]}")
+
+
+def _build_one(raw: dict, stem: str, fmu_path: str, step_size: float, cc_jobs: int, extra_cflags):
+    t0 = time.perf_counter()
+    cfg = config_from_dict(raw)
+    block = make_block(cfg, stem)
+    t1 = time.perf_counter()
+    res = build_fmu(block, fmu_path, model_identifier=stem, step_size=step_size, jobs=cc_jobs,
+                    extra_cflags=extra_cflags)
+    res.timings["block_seconds"] = t1 - t0
+    res.timings["wall_seconds"] = time.perf_counter() - t0
+    res.timings["kind"] = block.options.get("kind")
+    res.timings["sizes"] = {"nx": block.nx, "nu": block.nu, "np": block.np, "ny": block.ny}
+    return res
+
+
+def _gcc_version() -> str:
+    try:
+        return subprocess.run([CC, "--version"], capture_output=True, text=True).stdout.splitlines()[0]
+    except Exception:  # pragma: no cover
+        return "unknown"
+
+
+def _robofmu_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("robofmu")
+    except Exception:  # pragma: no cover
+        return "unknown"
+
+
+def _write_json_atomic(path: str, data: dict) -> None:
+    d = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=".build_", suffix=".json.part", dir=d)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            json.dump(data, fh, indent=2, sort_keys=False)
+            fh.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def build_all(out_dir: str, config_path: str | None = None, step_size: float = 1e-3, jobs: int = 2,
+              extra_cflags: list[str] | None = None) -> dict[str, BuildResult]:
+    """Build plant.fmu, controller_proposed.fmu, controller_comparison.fmu and build.json in out_dir.
+
+    config_path: TOML build configuration (codegen/config.py format); None = the paper preset.
+    jobs: number of FMUs built at the same time (worker processes, one gcc job each); 1 = one after
+    the other in this process (two gcc jobs each).
+    extra_cflags: appended to every compile after PAPER_CFLAGS (-O3); the tests pass ["-Werror"].
+    Returns {"plant": BuildResult, "controller_proposed": ..., "controller_comparison": ...}.
+    Raises ModelError (bad configuration: before anything is written), FmuBuildError (compiler) or
+    ProjectError; an old build.json is removed first, so a failed build leaves none.
+    """
+    t0 = time.perf_counter()
+    if not (isinstance(step_size, (int, float)) and step_size > 0 and step_size == step_size and step_size < float("inf")):
+        raise ModelError("step_size", step_size, "must be a finite number > 0")
+    raw, cfg = read_config(config_path)
+    cflags = PAPER_CFLAGS + list(extra_cflags or [])
+    for stem in FMUS:  # every Block is built (and checked) before any C is generated
+        make_block(cfg, stem)
+    out_dir = os.path.abspath(out_dir)
+    os.makedirs(out_dir, exist_ok=True)
+    paths = {stem: os.path.join(out_dir, stem + ".fmu") for stem in FMUS}
+    record = os.path.join(out_dir, BUILD_JSON)
+    if os.path.exists(record):  # a failed build must not leave a record describing other FMUs
+        os.unlink(record)
+    jobs = max(1, int(jobs))
+    results: dict[str, BuildResult] = {}
+    if jobs == 1:
+        for stem in FMUS:
+            results[stem] = _build_one(raw, stem, paths[stem], step_size, 2, cflags)
+    else:
+        ctx = mp.get_context("fork") if sys.platform.startswith("linux") else mp.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=min(jobs, len(FMUS)), mp_context=ctx) as ex:
+            futs = {stem: ex.submit(_build_worker, raw, stem, paths[stem], step_size, 1, cflags)
+                    for stem in FMUS}
+            for stem, fut in futs.items():
+                results[stem] = _unwrap(stem, fut.result())
+    wall = time.perf_counter() - t0
+    import casadi
+
+    data = {
+        "format": FORMAT,
+        "robofmu": _robofmu_version(),
+        "config_path": None if config_path is None else os.path.abspath(str(config_path)),
+        "config": raw,
+        "config_sha256": hashlib.sha256(json.dumps(raw, sort_keys=True).encode()).hexdigest(),
+        "step_size": step_size,
+        "build_seconds": wall,
+        "jobs": jobs,
+        "tools": {"python": platform.python_version(), "casadi": casadi.__version__, "cc": _gcc_version(),
+                  "cflags": " ".join(CFLAGS + cflags)},
+        "fmus": {stem: _result_json(r, out_dir) for stem, r in results.items()},
+    }
+    _write_json_atomic(record, data)
+    return results
+
+
+def _result_json(r: BuildResult, out_dir: str) -> dict:
+    t = dict(r.timings)
+    return {
+        "file": os.path.relpath(r.path, out_dir),
+        "guid": r.guid,
+        "model_identifier": r.model_identifier,
+        "kind": t.pop("kind", None),
+        "sizes": t.pop("sizes", {}),
+        "c_bytes": r.c_bytes,
+        "casadi_c_bytes": r.casadi_c_bytes,
+        "so_bytes": r.so_bytes,
+        "fmu_bytes": os.path.getsize(r.path),
+        "generation_seconds": r.generation_seconds,
+        "compile_seconds": r.compile_seconds,
+        "timings": t,
+        "compiler_warnings": r.compiler_warnings,
+    }
+
+
+def read_build_json(out_dir: str) -> dict:
+    path = os.path.join(os.path.abspath(out_dir), BUILD_JSON)
+    try:
+        with open(path, encoding="utf-8") as fh:
+            data = json.load(fh)
+    except FileNotFoundError:
+        raise ProjectError(f"{path} not found: build the FMUs first (robofmu build --out {out_dir})") from None
+    except json.JSONDecodeError as e:
+        raise ProjectError(f"{path} is not valid JSON: {e}") from None
+    if data.get("format") != FORMAT or not isinstance(data.get("fmus"), dict):
+        raise ProjectError(f"{path}: not a robofmu build record (format {data.get('format')!r}, expected {FORMAT!r})")
+    return data
+
+
+def format_build(results: dict[str, BuildResult], total_seconds: float | None = None) -> str:
+    """One line per FMU: path, GUID, C size, generation and compile time."""
+    lines = [f"{'FMU':<24} {'C kB':>7} {'.so kB':>7} {'gen s':>6} {'cc s':>6}  guid"]
+    for stem, r in results.items():
+        lines.append(f"{stem:<24} {r.c_bytes / 1e3:>7.1f} {r.so_bytes / 1e3:>7.1f} {r.generation_seconds:>6.2f} "
+                     f"{r.compile_seconds:>6.2f}  {r.guid}")
+        if r.compiler_warnings:
+            lines.append(f"  compiler warnings:\n{r.compiler_warnings}")
+    if total_seconds is not None:
+        lines.append(f"total build time {total_seconds:.2f} s")
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------
+# verify
+# --------------------------------------------------------------------------------------------
+
+def verify_all(out_dir: str, config_path: str | None = None, n_random: int = 5, seed: int = 0,
+               duration: float = 2.0, h: float | None = None, **kw) -> list[VerifyReport]:
+    """verify_fmu for each FMU in out_dir against Blocks rebuilt from build.json's configuration.
+
+    config_path: use this TOML file instead of the recorded configuration.  h: defaults to the
+    recorded step size.  A GUID different from build.json's, or a missing FMU, is reported as a
+    failure of that FMU.  Extra keywords go to verify_fmu.
+    """
+    from fmpy import read_model_description
+
+    data = read_build_json(out_dir)
+    out_dir = os.path.abspath(out_dir)
+    if config_path is not None:
+        raw, _ = read_config(config_path)
+        where = str(config_path)
+    else:
+        raw, where = data.get("config", {}), f"{os.path.join(out_dir, BUILD_JSON)}: config"
+    blocks = blocks_from_config(raw, where=where)
+    step = float(h if h is not None else data.get("step_size", 1e-3))
+    reports = []
+    for stem, entry in data["fmus"].items():
+        if stem not in blocks:
+            raise ProjectError(f"{BUILD_JSON} lists an unknown FMU {stem!r}; known: {list(FMUS)}")
+        fmu_path = os.path.join(out_dir, entry.get("file", stem + ".fmu"))
+        block = blocks[stem]
+        try:
+            guid = read_model_description(fmu_path).guid if os.path.isfile(fmu_path) else None
+        except Exception as e:  # not a readable FMU
+            guid, err = None, e
+        else:
+            err = None
+        if guid is None or guid != entry.get("guid"):
+            r = VerifyReport(fmu_path=fmu_path, model_identifier=stem, block_name=block.name, n_random=n_random,
+                             seed=seed, duration=duration, h=step, rtol=kw.get("rtol", 1e-12), floor=kw.get("floor", 1e-6))
+            if not os.path.isfile(fmu_path):
+                r.failures.append(f"{fmu_path} does not exist")
+            elif err is not None:
+                r.failures.append(f"{fmu_path} cannot be read: {err}")
+            else:
+                r.failures.append(f"GUID {guid} differs from {BUILD_JSON} ({entry.get('guid')}): the FMU was rebuilt "
+                                  f"or replaced after build.json was written")
+            reports.append(r)
+            continue
+        try:
+            reports.append(verify_fmu(block, fmu_path, n_random=n_random, seed=seed, duration=duration, h=step, **kw))
+        except VerifyError as e:
+            r = VerifyReport(fmu_path=fmu_path, model_identifier=stem, block_name=block.name, n_random=n_random,
+                             seed=seed, duration=duration, h=step, rtol=kw.get("rtol", 1e-12), floor=kw.get("floor", 1e-6))
+            r.failures.append(str(e))
+            reports.append(r)
+    return reports
+
+
+# --------------------------------------------------------------------------------------------
+# CLI helpers (robofmu build / robofmu verify)
+# --------------------------------------------------------------------------------------------
+
+def cli_build(out_dir: str, config_path: str | None = None, jobs: int = 2, step_size: float = 1e-3) -> int:
+    """`robofmu build --out DIR [--config FILE]`: build, print a summary; 0 on success, 1 on a robofmu error."""
+    t0 = time.perf_counter()
+    try:
+        results = build_all(out_dir, config_path, step_size=step_size, jobs=jobs)
+    except RobofmuError as e:
+        print(f"robofmu build: error: {e}", file=sys.stderr)
+        return 1
+    print(format_build(results, time.perf_counter() - t0))
+    print(f"wrote {', '.join(os.path.basename(r.path) for r in results.values())} and {BUILD_JSON} in "
+          f"{os.path.abspath(out_dir)}")
+    return 0
+
+
+def cli_verify(out_dir: str, config_path: str | None = None, n_random: int = 5, duration: float = 2.0) -> int:
+    """`robofmu verify DIR`: verify every FMU, print the reports; 0 if all pass, 1 otherwise."""
+    try:
+        reports = verify_all(out_dir, config_path, n_random=n_random, duration=duration)
+    except RobofmuError as e:
+        print(f"robofmu verify: error: {e}", file=sys.stderr)
+        return 1
+    print(format_report(reports))
+    ok = all(r.ok for r in reports)
+    print(f"{sum(r.ok for r in reports)}/{len(reports)} FMUs pass" + ("" if ok else " -- VERIFICATION FAILED"))
+    return 0 if ok else 1
+
+
+__all__ = ["build_all", "verify_all", "cli_build", "cli_verify", "format_build", "read_build_json", "read_config",
+           "blocks_from_config", "ProjectError", "FMUS", "BUILD_JSON"]
