@@ -88,6 +88,11 @@ class Block:
     deriv: ca.Function
     step: ca.Function
     options: dict = field(default_factory=dict)  # structural build options, recorded for the spec/GUID
+    # what the Block was built from, for post-processing and tests (not part of the contract)
+    layout: object = None  # the ParamLayout behind `parameters`
+    arm_functions: object = None  # plant: the ArmFunctions its equations use
+    centres: object = None  # controllers with a network: the RBF centres (4n x N)
+    config: object = None  # controllers: the ControllerConfig
 
     @property
     def nx(self) -> int:

@@ -67,7 +67,7 @@ def build_arm_functions(n: int) -> ArmFunctions:
         P += m[i] * g * p_ci[1]
         joint = joint + l[i] * u_i
     p_ee = joint
-    M = ca.simplify(M) if hasattr(ca, "simplify") else M
+    M = ca.simplify(M)
     # Christoffel symbols: C_kj = sum_i 1/2 (dM_kj/dq_i + dM_ki/dq_j - dM_ij/dq_k) qd_i
     dM = [ca.jacobian(ca.vec(M), q[i]) for i in range(n)]  # dM/dq_i as n*n column (column-major)
     dM = [ca.reshape(d, n, n) for d in dM]

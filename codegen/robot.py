@@ -120,7 +120,9 @@ def arm_from_dict(d: dict) -> Arm:
         if key not in known:
             raise ModelError(f"arm.{key}", d[key], f"unknown key; known: {sorted(known)}")
     if "preset" in d:
-        arm = preset(d["preset"]) if "lc" not in d else paper_arm(lc=tuple(d["lc"]))
+        if "lc" in d and d["preset"] != "paper_2link":
+            raise ModelError("arm.lc", d["lc"], "an lc override applies to the paper_2link preset only; give links instead")
+        arm = preset(d["preset"]) if "lc" not in d else paper_arm(lc=tuple(float(v) for v in d["lc"]))
     else:
         if "links" not in d:
             raise ModelError("arm", d, "needs either 'preset' or 'links'")
