@@ -6,12 +6,13 @@ must fail one test, not kill pytest): each `sc_*` function below is a scenario e
 """
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
 
 import pytest
+
+from isolated import run_isolated
 
 TESTS = os.path.dirname(os.path.abspath(__file__))
 
@@ -21,14 +22,7 @@ TESTS = os.path.dirname(os.path.abspath(__file__))
 
 
 def run_scenario(name: str, *args, timeout: float = 60):
-    code = (f"import sys, json; sys.path.insert(0, {TESTS!r}); import test_fmu_runtime as m; "
-            f"r = m.{name}(*json.loads(sys.argv[1])); print('@@RESULT@@' + json.dumps(r))")
-    p = subprocess.run([sys.executable, "-c", code, json.dumps(args)], capture_output=True, text=True,
-                       timeout=timeout, cwd=TESTS)
-    assert p.returncode == 0, f"scenario {name} failed (exit {p.returncode}):\n{p.stdout[-2000:]}\n{p.stderr[-4000:]}"
-    lines = [ln for ln in p.stdout.splitlines() if ln.startswith("@@RESULT@@")]
-    assert lines, p.stdout
-    return json.loads(lines[-1][len("@@RESULT@@"):])
+    return run_isolated("test_fmu_runtime", name, *args, timeout=timeout)
 
 
 def _slave(d, name="inst"):
