@@ -16,13 +16,6 @@ import toy_blocks as tb
 VENV_BIN = os.path.dirname(sys.executable)
 
 
-@pytest.fixture(scope="session")
-def toys(tmp_path_factory):
-    root = tmp_path_factory.getbasetemp() / "toys"
-    root.mkdir(exist_ok=True)
-    return tb.built_toys(str(root))
-
-
 # ------------------------------------------------------------------------------------------
 # codegen
 # ------------------------------------------------------------------------------------------

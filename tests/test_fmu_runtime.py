@@ -346,15 +346,6 @@ def sc_simulate_dir(unzipdir, fmu_name):
 # ------------------------------------------------------------------------------------------
 
 
-@pytest.fixture(scope="session")
-def toys(tmp_path_factory):
-    import toy_blocks as tb
-
-    root = tmp_path_factory.getbasetemp() / "toys"
-    root.mkdir(exist_ok=True)
-    return tb.built_toys(str(root))
-
-
 def test_simulate_fmu_alone(toys):
     r = run_scenario("sc_simulate", toys["plant"]["fmu"], toys["ctrl"]["fmu"])
     assert r["n"] == 1001 and abs(r["t_end"] - 1.0) < 1e-12 and r["q1_0"] == 0.3
