@@ -1,9 +1,9 @@
-"""The paper scenario (scenarios/paper.toml) from the FMUs, 40 s, default step (about 15 s).
+"""The paper scenario (scenarios/paper.toml) from the FMUs, 40 s, default step (about 55 s).
 
-Steady-state error max|z1| over [30, 40] s, monolithic CVODES reference (codegen/reference.py):
-proposed [2.32e-6, 8.41e-7], comparison [7.28e-4, 2.30e-4].  At the default h = 1 ms the
-zero-order-hold coupling adds an O(h) error (docs/cosim.md): measured proposed [3.73e-5, 3.43e-5],
-comparison [1.88e-3, 8.82e-4].  This test pins those numbers (to 10 %) so a change is noticed.
+The co-simulation's steady-state error, max|z1| over [30, 40] s, must equal the monolithic CVODES
+reference within 10 % (issue 6). The reference is recomputed here from the same Blocks, not copied.
+The default (gauss-seidel-pc, h = 2e-4) measured ratios of 1.002/0.988 (proposed) and 1.000/1.000
+(comparison).
 """
 from __future__ import annotations
 
@@ -15,8 +15,16 @@ import numpy as np
 from robofmu.cosim.scenario import run_scenario, signals_for_figures
 
 SCEN = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scenarios")
-MEASURED = {"proposed": [3.73e-5, 3.43e-5], "comparison": [1.88e-3, 8.82e-4]}
-REFERENCE = {"proposed": [2.32e-6, 8.41e-7], "comparison": [7.28e-4, 2.30e-4]}
+
+
+def _reference_steady_state(kind):
+    from robofmu.codegen.config import BuildConfig
+    from robofmu.codegen.reference import closed_loop, closed_loop_signals, simulate_cvodes, summary_metrics
+
+    cfg = BuildConfig()
+    cl = closed_loop(cfg.plant_block(), cfg.controller_block(kind))
+    sig = closed_loop_signals(cl, simulate_cvodes(cl, 40.0, 1e-3))
+    return np.asarray(summary_metrics(sig)["max_abs_z1_30_40"])
 
 
 def test_paper_scenario_40s(tmp_path):
@@ -27,8 +35,7 @@ def test_paper_scenario_40s(tmp_path):
     assert s["complete"] is True
     for label in ("proposed", "comparison"):
         ss = np.asarray(s["controllers"][label]["metrics"]["max_abs_z1_30_40"])
-        np.testing.assert_allclose(ss, MEASURED[label], rtol=0.1)
-        assert np.all(ss > np.asarray(REFERENCE[label]))  # the coupling error is not below the reference
+        np.testing.assert_allclose(ss, _reference_steady_state(label), rtol=0.1)
     figs = signals_for_figures(r)
     assert set(figs) == {"proposed", "comparison"}
     for k in ("time", "q", "qd", "xd", "xd_dot", "z1", "tau", "omega", "omega_hat", "W_norm", "eps"):
