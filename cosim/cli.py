@@ -82,6 +82,14 @@ def _cmd_run(args) -> int:
     return 0 if result.complete else 1
 
 
+def _cmd_export_ssp(args) -> int:
+    from .ssp import export_ssp
+
+    path = export_ssp(args.scenario, args.out, quiet=False)
+    print(f"wrote {path}")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="robofmu", description="Robot models and controllers -> C -> FMI 2.0 CS FMUs -> co-simulation")
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -115,6 +123,11 @@ def main(argv=None) -> int:
     ru.add_argument("--no-plots", action="store_true")
     ru.add_argument("--quiet", action="store_true")
     ru.set_defaults(func=_cmd_run)
+
+    e = sub.add_parser("export-ssp", help="write a scenario as an SSP 1.0 archive (SystemStructure.ssd + FMUs)")
+    e.add_argument("scenario")
+    e.add_argument("--out", required=True, help="FILE.ssp")
+    e.set_defaults(func=_cmd_export_ssp)
 
     args = ap.parse_args(argv)
     try:
