@@ -90,6 +90,18 @@ def _cmd_export_ssp(args) -> int:
     return 0
 
 
+def _cmd_sweep(args) -> int:
+    from .sweep import run_sweep
+
+    rows = run_sweep(args.sweep, args.out, workers=args.workers, scheduler=args.scheduler, progress=not args.quiet)
+    counts = {}
+    for r in rows:
+        counts[r["status"]] = counts.get(r["status"], 0) + 1
+    print(f"sweep: {len(rows)} runs in {os.path.join(args.out, 'sweep.csv')}: "
+          + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())))
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="robofmu", description="Robot models and controllers -> C -> FMI 2.0 CS FMUs -> co-simulation")
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -128,6 +140,14 @@ def main(argv=None) -> int:
     e.add_argument("scenario")
     e.add_argument("--out", required=True, help="FILE.ssp")
     e.set_defaults(func=_cmd_export_ssp)
+
+    sw = sub.add_parser("sweep", help="many co-simulations of a scenario in parallel (Dask: local, or --scheduler)")
+    sw.add_argument("sweep", help="sweep file (TOML)")
+    sw.add_argument("--out", required=True)
+    sw.add_argument("--workers", type=int, help="local worker processes (default: all cores)")
+    sw.add_argument("--scheduler", help="tcp://HOST:PORT of a running Dask scheduler")
+    sw.add_argument("--quiet", action="store_true")
+    sw.set_defaults(func=_cmd_sweep)
 
     args = ap.parse_args(argv)
     try:

@@ -378,18 +378,33 @@ def run_scenario(path: str, out_dir: str, fmu_cache_dir: str | None = None, prog
     replaces scenario keys (tests, convergence studies).
     Writes out_dir/results.csv (time + `instance.variable` columns) and out_dir/summary.json.
     """
-    from fmpy import read_model_description
-
     sc = parse_scenario(path)
+    apply_overrides(sc, overrides)
+    log = None if quiet else (lambda s: print(s, file=sys.stderr))
+    fmus = build_fmus(sc, fmu_cache_dir, log)
+    result = simulate_scenario(sc, fmus, progress=progress, quiet=quiet)
+    write_outputs(out_dir, result.runs, result.summary)
+    result.out_dir = os.path.abspath(out_dir)
+    if not quiet:
+        print(summary_table(result.summary))
+    return result
+
+
+def apply_overrides(sc: Scenario, overrides: dict | None) -> None:
+    """Replace scenario keys in place (tests, convergence studies, sweeps)."""
     for k, v in (overrides or {}).items():
         if k not in ("step", "stop_time", "ordering", "output_interval", "bound"):
-            raise ScenarioError(str(path), f"overrides.{k}", v, "cannot be overridden")
+            raise ScenarioError(str(sc.path), f"overrides.{k}", v, "cannot be overridden")
         setattr(sc, k, v)
     if overrides and "step" in overrides and "output_interval" not in overrides:
         h = sc.step
         sc.output_interval = h * max(1, round(1e-3 / h)) if abs(round(1e-3 / h) * h - 1e-3) < 1e-12 else h
-    log = None if quiet else (lambda s: print(s, file=sys.stderr))
-    fmus = build_fmus(sc, fmu_cache_dir, log)
+
+
+def simulate_scenario(sc: Scenario, fmus: dict, progress: bool = True, quiet: bool = False) -> RunResult:
+    """Co-simulate every controller run of a parsed scenario on the given FMU files; write nothing."""
+    from fmpy import read_model_description
+
     mds = {k: read_model_description(p) for k, p in fmus.items()}
     masters = {}
     for r in sc.controllers:
@@ -434,10 +449,7 @@ def run_scenario(path: str, out_dir: str, fmu_cache_dir: str | None = None, prog
             except Exception as e:  # pragma: no cover
                 entry["reference_metrics"] = {"error": str(e)}
         summary["controllers"][r.label] = entry
-    write_outputs(out_dir, runs, summary)
-    if not quiet:
-        print(summary_table(summary))
-    return RunResult(sc, os.path.abspath(out_dir), runs, sigs, summary, complete, fmus)
+    return RunResult(sc, "", runs, sigs, summary, complete, fmus)
 
 
 def write_outputs(out_dir: str, runs: dict[str, CosimResult], summary: dict) -> None:
