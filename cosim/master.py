@@ -26,8 +26,10 @@ from __future__ import annotations
 import ctypes
 import math
 import os
+import shutil
 import sys
 import time as _time
+import weakref
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -181,10 +183,15 @@ class Master:
         if len(set(names)) != len(names):
             raise CosimError(f"{where}: instance names must be unique, got {names}")
         self.inst: dict[str, _Inst] = {}
+        self._cleanups = []  # directories extracted here go when the run ends (or the Master is collected)
         for s in instances:
             if not os.path.exists(s.fmu):
                 raise CosimError(f"{where}: instance {s.name}: FMU file {s.fmu!r} not found")
-            self.inst[s.name] = _Inst(s, _unzip_dir(s.fmu, unz))
+            fresh = s.fmu not in unz and not os.path.isdir(s.fmu)
+            d = _unzip_dir(s.fmu, unz)
+            if fresh:
+                self._cleanups.append(weakref.finalize(self, shutil.rmtree, d, True))
+            self.inst[s.name] = _Inst(s, d)
         self._resolve_connections(connections, check_inputs)
         self._resolve_start()
         self._resolve_record(record)
@@ -452,6 +459,8 @@ class Master:
                     except Exception:
                         pass
             self._terminate()
+            for c in self._cleanups:
+                c()
         wall = _time.perf_counter() - tic
         if complete:
             message = f"completed {K} steps of h = {h:g} s ({self.ordering}) in {wall:.2f} s"
