@@ -166,7 +166,7 @@ def timed_master_class():
 
 
 def run_master(pl: dict, ct: dict, t_end: float, ordering: str, record_mode: str, profile: bool = False,
-               h: float = H) -> dict:
+               h: float = H, compiled: bool = True) -> dict:
     from robofmu.cosim.master import InstanceSpec
 
     TM = timed_master_class()
@@ -176,7 +176,7 @@ def run_master(pl: dict, ct: dict, t_end: float, ordering: str, record_mode: str
     tic = time.perf_counter()
     # the extracted directories: Master(.fmu) would fmpy.extract into a new temp dir per run and never remove it
     m = TM([InstanceSpec(P, pl["dir"]), InstanceSpec(C, ct["dir"])], CONNS, h, t_end, 0.0, ordering, record, every,
-           BOUND, where="bench")
+           BOUND, where="bench", compiled=compiled)
     t_setup = time.perf_counter() - tic
     prof = cProfile.Profile() if profile else None
     t1 = time.perf_counter()
@@ -578,6 +578,8 @@ def main(argv=None) -> int:
             cA: (lambda i: run_c(exe, pl, ct, T, "gauss-seidel", tr("c_gs") if i == 0 else None), "loop_s"),
             "fmpy master GS, no-rec": (lambda i: run_master(pl, ct, T, "gauss-seidel", "no-rec"), "loop_s"),
             "fmpy master GS, exch-rec": (lambda i: run_master(pl, ct, T, "gauss-seidel", "exch-rec"), "loop_s"),
+            "fmpy master GS, Python loop, no-rec": (lambda i: run_master(pl, ct, T, "gauss-seidel", "no-rec", compiled=False), "loop_s"),
+            "fmpy master GS, Python loop, exch-rec": (lambda i: run_master(pl, ct, T, "gauss-seidel", "exch-rec", compiled=False), "loop_s"),
             "raw-ctypes Python loop (reference)": (lambda i: run_raw_python(pl, ct, T), "loop_s"),
         }
         if not a.no_scenario:
@@ -697,7 +699,7 @@ def main(argv=None) -> int:
             for k, v in cm.items():
                 print(f"  {v:6.3f}  {k}")
             Tp = min(a.profile_seconds, T)
-            pr = run_master(pl, ct, Tp, "gauss-seidel", "exch-rec", profile=True)
+            pr = run_master(pl, ct, Tp, "gauss-seidel", "exch-rec", profile=True, compiled=False)
             text, summ = profile_summary(pr["profile"], pr["steps"])
             report["profile"] = {"t_end": Tp, "top": summ}
             print(f"\ncProfile, fmpy master GS exch-rec, {Tp:g} s ({pr['steps']} steps), by own time:")

@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..codegen.errors import RobofmuError
+from . import cstep
 
 ORDERINGS = ("gauss-seidel", "jacobi", "gauss-seidel-pc")
 STATUS = {0: "fmi2OK", 1: "fmi2Warning", 2: "fmi2Discard", 3: "fmi2Error", 4: "fmi2Fatal", 5: "fmi2Pending"}
@@ -162,7 +163,8 @@ class Master:
 
     def __init__(self, instances: list[InstanceSpec], connections: list[tuple[str, str]], h: float,
                  t_stop: float, t0: float = 0.0, ordering: str = "gauss-seidel", record: list[str] | None = None,
-                 record_every: int = 1, bound: float = 1e8, check_inputs: bool = True, where: str = "cosim"):
+                 record_every: int = 1, bound: float = 1e8, check_inputs: bool = True, where: str = "cosim",
+                 compiled: bool = True):
         if not (isinstance(h, (int, float)) and math.isfinite(h) and h > 0):
             raise CosimError(f"{where}: step = {h!r}: the communication step must be a finite number > 0")
         if not (math.isfinite(t_stop) and t_stop > t0):
@@ -178,6 +180,7 @@ class Master:
         self.record_every = int(record_every)
         self.bound = float(bound)
         self.where = where
+        self.compiled = bool(compiled)  # C inner loop for gauss-seidel/jacobi; False: the Python reference loop
         unz: dict = {}
         names = [s.name for s in instances]
         if len(set(names)) != len(names):
@@ -403,7 +406,12 @@ class Master:
             states = [(i, ctypes.c_void_p()) for i in insts] if pc else []
             if pc and not all(i.md.coSimulation.canGetAndSetFMUstate for i in insts):
                 raise _Stop("ordering gauss-seidel-pc needs canGetAndSetFMUstate in every FMU")
-            while True:
+            stepper = cstep.load() if (self.compiled and not pc) else None
+            if stepper is not None:
+                k, row, failure = self._run_compiled(stepper, gs, links, insts, data, times, bar, bar_every)
+                if failure:
+                    raise _Stop(failure)
+            while stepper is None:
                 t = t0 + k * h
                 last = k == K
                 try:
@@ -482,11 +490,56 @@ class Master:
             data[row, sl] = view
             if not (np.max(np.abs(view)) <= self.bound):
                 times[row] = t
-                bad = int(np.argmax(~np.isfinite(view) | (np.abs(view) > self.bound)))
-                col = self.columns[sl.start + bad]
-                raise _Stop(f"{inst.name}: recorded value {col} = {view[bad]:g} is non-finite or beyond the bound "
-                            f"{self.bound:g} at t = {t:.10g} s (state blew up)")
+                raise _Stop(self._rec_blowup(inst, view, sl, t))
         times[row] = t
+
+    def _rec_blowup(self, inst, view, sl, t) -> str:
+        bad = int(np.argmax(~np.isfinite(view) | (np.abs(view) > self.bound)))
+        col = self.columns[sl.start + bad]
+        return (f"{inst.name}: recorded value {col} = {view[bad]:g} is non-finite or beyond the bound "
+                f"{self.bound:g} at t = {t:.10g} s (state blew up)")
+
+    def _run_compiled(self, run_c, gs, links, insts, data, times, bar, chunk):
+        """The Gauss-Seidel / Jacobi loop in C (cosim/c/stepper.c): the same fmi2 calls in the same
+        order as the Python loop, on fmpy's resolved function pointers; failures become the same
+        messages.  Returns (k, row, failure message or None) as the Python loop leaves them."""
+        K, h, t0 = self.K, self.h, self.t0
+        clinks = (cstep.Link * max(1, len(links)))()
+        for j, L in enumerate(links):
+            s_, d_ = L.src.slave, L.dst.slave
+            clinks[j] = cstep.Link(cstep.fn_pointer(s_, "fmi2GetReal"), s_.component, cstep.fn_pointer(d_, "fmi2SetReal"),
+                                   d_.component, cstep.address(L.src_vr), cstep.address(L.dst_vr), L.n, cstep.address(L.buf))
+        csteps = (cstep.Stepper * len(insts))()
+        for i, inst in enumerate(insts):
+            csteps[i] = cstep.Stepper(cstep.fn_pointer(inst.slave, "fmi2DoStep"), inst.slave.component)
+        crecs = (cstep.Rec * max(1, len(self.rec)))()
+        for r, (inst, vr, buf, view, sl) in enumerate(self.rec):
+            crecs[r] = cstep.Rec(cstep.fn_pointer(inst.slave, "fmi2GetReal"), inst.slave.component, cstep.address(vr),
+                                 len(view), sl.start, cstep.address(buf))
+        out = cstep.Outcome()
+        k, row = 0, 0
+        while k <= K:
+            k_end = min(K, k + chunk - 1)
+            run_c(0 if gs else 1, t0, h, k, k_end, K, self.record_every, clinks, len(links), csteps, len(insts),
+                  crecs, len(self.rec), data.ctypes.data, times.ctypes.data, data.shape[1], row, self.bound, out)
+            k, row = out.k, out.row
+            if out.kind != cstep.OK:
+                return k, row, self._compiled_failure(out, links, insts, t0 + k * h)
+            bar.update(min(k, K))
+        return K, row, None
+
+    def _compiled_failure(self, out, links, insts, t) -> str:
+        status = STATUS.get(out.status, out.status)
+        if out.kind in (cstep.GET, cstep.SET, cstep.REC_GET):
+            return f"{self.where}: an fmi2GetReal/fmi2SetReal returned {status} at t = {t:.10g} s"
+        if out.kind == cstep.LINK_BOUND:
+            return self._blowup(links[out.index], links[out.index].view, t)
+        if out.kind == cstep.REC_BOUND:
+            inst, vr, buf, view, sl = self.rec[out.index]
+            return self._rec_blowup(inst, view, sl, t)
+        inst = insts[out.index]
+        return (f"{inst.name} ({os.path.basename(inst.spec.fmu)}): fmi2DoStep returned "
+                f"{status} at t = {t:.10g} s (step to {t + self.h:.10g} s)")
 
     def _blowup(self, L: _Link, view, t) -> str:
         bad = int(np.argmax(~np.isfinite(view) | (np.abs(view) > self.bound)))

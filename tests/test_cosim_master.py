@@ -188,3 +188,39 @@ def test_orderings_converge(tmp_path, cache, reference_2s, ordering, h):
     order = math.log2(e1 / e2)
     expect = 2.0 if ordering.endswith("-pc") else 1.0
     assert order > expect - 0.3, (ordering, e1, e2, order)
+
+
+# --------------------------------------------------------------------------------------------
+# the compiled inner loop (cosim/c/stepper.c) against the Python reference loop
+
+
+@pytest.mark.parametrize("ordering, h, t_end", [("gauss-seidel", 1e-3, 2.0), ("jacobi", 2e-4, 1.0)])
+def test_compiled_loop_is_bit_identical_to_python_loop(ordering, h, t_end):
+    from robofmu.cosim import cstep
+    from robofmu.cosim.fmucache import fmu_for
+    from robofmu.cosim.master import InstanceSpec, Master
+
+    assert cstep.load() is not None  # gcc is a requirement of robofmu; the C loop must build
+    pl, pc = fmu_for({}, "plant"), fmu_for({}, "proposed")
+    conns = [("plant.q", "ctrl.q"), ("plant.qd", "ctrl.qd"), ("ctrl.tau", "plant.tau")]
+    rec = ["plant.q", "plant.qd", "ctrl.tau", "ctrl.omega_hat", "ctrl.W_norm"]
+    runs = [Master([InstanceSpec("plant", pl), InstanceSpec("ctrl", pc)], conns, h, t_end, ordering=ordering,
+                   record=rec, record_every=3, compiled=c).run() for c in (False, True)]
+    a, b = runs
+    assert a.complete and b.complete and a.steps == b.steps
+    assert np.array_equal(a.time, b.time) and np.array_equal(a.data, b.data)
+    assert a.data.shape[0] == int(round(t_end / h)) // 3 + 1 + (1 if int(round(t_end / h)) % 3 else 0)
+
+
+def test_compiled_loop_reports_a_blow_up_like_the_python_loop():
+    from robofmu.cosim.fmucache import fmu_for
+    from robofmu.cosim.master import InstanceSpec, Master
+
+    pl, pc = fmu_for({}, "plant"), fmu_for({}, "proposed")
+    conns = [("plant.q", "ctrl.q"), ("plant.qd", "ctrl.qd"), ("ctrl.tau", "plant.tau")]
+    # Jacobi at 1 ms is beyond its stability limit (docs/cosim.md): it blows up within 0.05 s
+    a, b = (Master([InstanceSpec("plant", pl), InstanceSpec("ctrl", pc)], conns, 1e-3, 0.2, ordering="jacobi",
+                   record=["plant.q", "ctrl.tau"], compiled=c).run() for c in (False, True))
+    assert not a.complete and not b.complete
+    assert a.message == b.message and "blew up" in a.message
+    assert a.steps == b.steps and np.array_equal(a.data, b.data, equal_nan=True)

@@ -1,0 +1,143 @@
+/* robofmu.cosim stepper: the master's inner loop in C, for the Gauss-Seidel and Jacobi orderings.
+ *
+ * fmpy loads, instantiates, initializes and wires the FMUs; Python hands this loop the fmi2
+ * function pointers fmpy resolved plus preallocated buffers, and it performs exactly the calls the
+ * Python reference loop (cosim/master.py) makes, in the same order, for steps [k, k_end].  On the
+ * first failure it returns, describing what failed, so Python can report it as it always does.
+ */
+#include <math.h>
+#include <stddef.h>
+
+typedef int (*rf_get_t)(void *, const unsigned int *, size_t, double *);
+typedef int (*rf_set_t)(void *, const unsigned int *, size_t, const double *);
+typedef int (*rf_step_t)(void *, double, double, int);
+
+typedef struct {
+    rf_get_t get;
+    void *src;
+    rf_set_t set;
+    void *dst;
+    const unsigned int *svr;
+    const unsigned int *dvr;
+    size_t n;
+    double *buf;
+} rf_link;
+
+typedef struct {
+    rf_step_t step;
+    void *comp;
+} rf_stepper;
+
+typedef struct {
+    rf_get_t get;
+    void *comp;
+    const unsigned int *vr;
+    size_t n;
+    size_t col; /* first column in the record table */
+    double *buf;
+} rf_rec;
+
+enum { RF_OK = 0, RF_GET = 1, RF_SET = 2, RF_LINK_BOUND = 3, RF_REC_GET = 4, RF_REC_BOUND = 5, RF_STEP = 6 };
+
+typedef struct {
+    long k;      /* step index reached (the one that failed, or k_end + 1 when done) */
+    long row;    /* next record row */
+    int kind;    /* RF_* */
+    int index;   /* link, record group or stepper index */
+    int element; /* element within the link / record group */
+    int status;  /* fmi2 status of a failed call */
+} rf_outcome;
+
+static int over(const double *v, size_t n, double bound, int *which) {
+    for (size_t i = 0; i < n; ++i) {
+        if (!(fabs(v[i]) <= bound)) { /* NaN fails too */
+            *which = (int)i;
+            return 1;
+        }
+    }
+    return 0;
+}
+
+static int record(const rf_rec *recs, int nrecs, double *data, double *times, size_t ncols, long row, double t,
+                  double bound, rf_outcome *out) {
+    for (int r = 0; r < nrecs; ++r) {
+        const rf_rec *R = &recs[r];
+        int st = R->get(R->comp, R->vr, R->n, R->buf);
+        if (st > 1) {
+            out->kind = RF_REC_GET, out->index = r, out->status = st;
+            return 1;
+        }
+        double *dst = data + (size_t)row * ncols + R->col;
+        for (size_t i = 0; i < R->n; ++i) dst[i] = R->buf[i];
+        int e;
+        if (over(R->buf, R->n, bound, &e)) {
+            times[row] = t;
+            out->kind = RF_REC_BOUND, out->index = r, out->element = e;
+            return 1;
+        }
+    }
+    times[row] = t;
+    return 0;
+}
+
+/* jacobi = 0: Gauss-Seidel (links in feedthrough order, each get immediately followed by its set);
+ * jacobi = 1: all gets, record, then all sets.  Time is t0 + k*h. */
+__attribute__((visibility("default"))) void rf_run(int jacobi, double t0, double h, long k, long k_end, long K,
+                                                   long record_every, const rf_link *links, int nlinks,
+                                                   const rf_stepper *steppers, int nsteppers, const rf_rec *recs,
+                                                   int nrecs, double *data, double *times, size_t ncols, long row,
+                                                   double bound, rf_outcome *out) {
+    out->kind = RF_OK, out->index = out->element = out->status = 0;
+    for (; k <= k_end; ++k) {
+        double t = t0 + (double)k * h;
+        int last = k == K;
+        out->k = k, out->row = row;
+        for (int j = 0; j < nlinks; ++j) {
+            const rf_link *L = &links[j];
+            int st = L->get(L->src, L->svr, L->n, L->buf);
+            if (st > 1) {
+                out->kind = RF_GET, out->index = j, out->status = st;
+                return;
+            }
+            if (!jacobi) {
+                st = L->set(L->dst, L->dvr, L->n, L->buf);
+                if (st > 1) {
+                    out->kind = RF_SET, out->index = j, out->status = st;
+                    return;
+                }
+            }
+            int e;
+            if (over(L->buf, L->n, bound, &e)) {
+                out->kind = RF_LINK_BOUND, out->index = j, out->element = e;
+                return;
+            }
+        }
+        if (k % record_every == 0 || last) {
+            if (record(recs, nrecs, data, times, ncols, row, t, bound, out)) return;
+            ++row;
+            out->row = row;
+        }
+        if (jacobi) {
+            for (int j = 0; j < nlinks; ++j) {
+                const rf_link *L = &links[j];
+                int st = L->set(L->dst, L->dvr, L->n, L->buf);
+                if (st > 1) {
+                    out->kind = RF_SET, out->index = j, out->status = st;
+                    return;
+                }
+            }
+        }
+        if (last) {
+            out->k = k + 1;
+            return;
+        }
+        for (int i = 0; i < nsteppers; ++i) {
+            int st = steppers[i].step(steppers[i].comp, t, h, 1);
+            if (st > 1) {
+                out->kind = RF_STEP, out->index = i, out->status = st;
+                return;
+            }
+        }
+    }
+    out->k = k, out->row = row;
+}

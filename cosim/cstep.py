@@ -1,0 +1,91 @@
+"""robofmu.cosim.cstep: compile and bind the C inner loop (cosim/c/stepper.c) the master can use.
+
+The library is built once per source version with the system C compiler into the robofmu cache
+(`$ROBOFMU_CACHE/../stepper` or ~/.cache/robofmu/stepper), written to a temporary name and renamed.
+Without a compiler, `load()` returns None and the master keeps its pure-Python loop.
+"""
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+
+_SRC = os.path.join(os.path.dirname(os.path.abspath(__file__)), "c", "stepper.c")
+_LIB = None
+_TRIED = False
+
+OK, GET, SET, LINK_BOUND, REC_GET, REC_BOUND, STEP = range(7)
+
+
+class Link(ctypes.Structure):
+    _fields_ = [("get", ctypes.c_void_p), ("src", ctypes.c_void_p), ("set", ctypes.c_void_p), ("dst", ctypes.c_void_p),
+                ("svr", ctypes.c_void_p), ("dvr", ctypes.c_void_p), ("n", ctypes.c_size_t), ("buf", ctypes.c_void_p)]
+
+
+class Stepper(ctypes.Structure):
+    _fields_ = [("step", ctypes.c_void_p), ("comp", ctypes.c_void_p)]
+
+
+class Rec(ctypes.Structure):
+    _fields_ = [("get", ctypes.c_void_p), ("comp", ctypes.c_void_p), ("vr", ctypes.c_void_p), ("n", ctypes.c_size_t),
+                ("col", ctypes.c_size_t), ("buf", ctypes.c_void_p)]
+
+
+class Outcome(ctypes.Structure):
+    _fields_ = [("k", ctypes.c_long), ("row", ctypes.c_long), ("kind", ctypes.c_int), ("index", ctypes.c_int),
+                ("element", ctypes.c_int), ("status", ctypes.c_int)]
+
+
+def _cache_dir() -> str:
+    env = os.environ.get("ROBOFMU_CACHE")
+    base = os.path.dirname(os.path.abspath(env)) if env else os.path.join(os.path.expanduser("~"), ".cache", "robofmu")
+    return os.path.join(base, "stepper")
+
+
+def load():
+    """The bound `rf_run` function, or None when no C compiler is available."""
+    global _LIB, _TRIED
+    if _TRIED:
+        return _LIB
+    _TRIED = True
+    cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
+    with open(_SRC, "rb") as fh:
+        tag = hashlib.sha256(fh.read()).hexdigest()[:16]
+    d = _cache_dir()
+    so = os.path.join(d, f"stepper-{tag}.so")
+    if not os.path.isfile(so):
+        if cc is None:
+            return None
+        os.makedirs(d, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=d, suffix=".so")
+        os.close(fd)
+        try:
+            subprocess.run([cc, "-std=c99", "-O2", "-fPIC", "-shared", "-fvisibility=hidden", "-Wall", "-Wextra",
+                            "-o", tmp, _SRC, "-lm"], check=True, capture_output=True, text=True)
+            os.replace(tmp, so)
+        except (subprocess.CalledProcessError, OSError):
+            return None
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+    lib = ctypes.CDLL(so)
+    f = lib.rf_run
+    f.restype = None
+    f.argtypes = [ctypes.c_int, ctypes.c_double, ctypes.c_double, ctypes.c_long, ctypes.c_long, ctypes.c_long,
+                  ctypes.c_long, ctypes.POINTER(Link), ctypes.c_int, ctypes.POINTER(Stepper), ctypes.c_int,
+                  ctypes.POINTER(Rec), ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_long,
+                  ctypes.c_double, ctypes.POINTER(Outcome)]
+    _LIB = f
+    return f
+
+
+def fn_pointer(slave, name: str) -> int:
+    """Address of the raw fmi2 function fmpy resolved in the FMU's shared library."""
+    return ctypes.cast(getattr(slave.dll, name), ctypes.c_void_p).value
+
+
+def address(obj) -> int:
+    return ctypes.cast(obj, ctypes.c_void_p).value
