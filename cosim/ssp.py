@@ -3,7 +3,8 @@
 Every controller run of the scenario becomes two components, `plant_<label>` and `<label>`, wired
 by the scenario's connections element by element (`q[1]`, `q[2]`, ...), with the scenario's start
 values as inline parameter sets.  The DefaultExperiment carries start/stop time, and an
-Open Simulation Platform annotation carries the communication step with `numWorkerThreads="0"`
+Open Simulation Platform annotation (`osp:Algorithm/osp:FixedStepAlgorithm`, the form libcosim's
+parser requires) carries the communication step with `numWorkerThreads="0"`
 (libcosim otherwise hands every step to a worker thread).  SSP has no notion of robofmu's
 orderings: importers use their own master algorithm (libcosim and ecos are Jacobi masters).
 """
@@ -86,7 +87,9 @@ def scenario_ssd(sc, fmus: dict) -> tuple[str, dict]:
         f'  <ssd:DefaultExperiment startTime="{sc.start_time!r}" stopTime="{sc.stop_time!r}">',
         "    <ssd:Annotations>",
         '      <ssc:Annotation type="com.opensimulationplatform">',
-        f'        <osp:FixedStepAlgorithm baseStepSize="{sc.step!r}" numWorkerThreads="0"/>',
+        "        <osp:Algorithm>",
+        f'          <osp:FixedStepAlgorithm baseStepSize="{sc.step!r}" numWorkerThreads="0"/>',
+        "        </osp:Algorithm>",
         "      </ssc:Annotation>",
         "    </ssd:Annotations>",
         "  </ssd:DefaultExperiment>",
