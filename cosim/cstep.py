@@ -17,16 +17,19 @@ _SRC = os.path.join(os.path.dirname(os.path.abspath(__file__)), "c", "stepper.c"
 _LIB = None
 _TRIED = False
 
-OK, GET, SET, LINK_BOUND, REC_GET, REC_BOUND, STEP = range(7)
+OK, GET, SET, LINK_BOUND, REC_GET, REC_BOUND, STEP, GETSTATE, SETSTATE = range(9)
+ORDERING_CODES = {"gauss-seidel": 0, "jacobi": 1, "gauss-seidel-pc": 2}
 
 
 class Link(ctypes.Structure):
     _fields_ = [("get", ctypes.c_void_p), ("src", ctypes.c_void_p), ("set", ctypes.c_void_p), ("dst", ctypes.c_void_p),
-                ("svr", ctypes.c_void_p), ("dvr", ctypes.c_void_p), ("n", ctypes.c_size_t), ("buf", ctypes.c_void_p)]
+                ("svr", ctypes.c_void_p), ("dvr", ctypes.c_void_p), ("n", ctypes.c_size_t), ("buf", ctypes.c_void_p),
+                ("save", ctypes.c_void_p)]
 
 
 class Stepper(ctypes.Structure):
-    _fields_ = [("step", ctypes.c_void_p), ("comp", ctypes.c_void_p)]
+    _fields_ = [("step", ctypes.c_void_p), ("comp", ctypes.c_void_p), ("getstate", ctypes.c_void_p),
+                ("setstate", ctypes.c_void_p), ("state", ctypes.c_void_p)]
 
 
 class Rec(ctypes.Structure):
@@ -63,7 +66,7 @@ def load():
         fd, tmp = tempfile.mkstemp(dir=d, suffix=".so")
         os.close(fd)
         try:
-            subprocess.run([cc, "-std=c99", "-O2", "-fPIC", "-shared", "-fvisibility=hidden", "-Wall", "-Wextra",
+            subprocess.run([cc, "-std=c99", "-O2", "-fPIC", "-shared", "-fvisibility=hidden", "-ffp-contract=off", "-Wall", "-Wextra",
                             "-o", tmp, _SRC, "-lm"], check=True, capture_output=True, text=True)
             os.replace(tmp, so)
         except (subprocess.CalledProcessError, OSError):

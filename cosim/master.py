@@ -406,9 +406,9 @@ class Master:
             states = [(i, ctypes.c_void_p()) for i in insts] if pc else []
             if pc and not all(i.md.coSimulation.canGetAndSetFMUstate for i in insts):
                 raise _Stop("ordering gauss-seidel-pc needs canGetAndSetFMUstate in every FMU")
-            stepper = cstep.load() if (self.compiled and not pc) else None
+            stepper = cstep.load() if self.compiled else None
             if stepper is not None:
-                k, row, failure = self._run_compiled(stepper, gs, links, insts, data, times, bar, bar_every)
+                k, row, failure = self._run_compiled(stepper, links, insts, states, data, times, bar, bar_every)
                 if failure:
                     raise _Stop(failure)
             while stepper is None:
@@ -499,19 +499,27 @@ class Master:
         return (f"{inst.name}: recorded value {col} = {view[bad]:g} is non-finite or beyond the bound "
                 f"{self.bound:g} at t = {t:.10g} s (state blew up)")
 
-    def _run_compiled(self, run_c, gs, links, insts, data, times, bar, chunk):
-        """The Gauss-Seidel / Jacobi loop in C (cosim/c/stepper.c): the same fmi2 calls in the same
-        order as the Python loop, on fmpy's resolved function pointers; failures become the same
-        messages.  Returns (k, row, failure message or None) as the Python loop leaves them."""
+    def _run_compiled(self, run_c, links, insts, states, data, times, bar, chunk):
+        """The inner loop in C (cosim/c/stepper.c): the same fmi2 calls in the same order as the
+        Python loop, on fmpy's resolved function pointers; failures become the same messages.
+        `states` holds the FMU-state handles of gauss-seidel-pc (freed by the caller).
+        Returns (k, row, failure message or None) as the Python loop leaves them."""
         K, h, t0 = self.K, self.h, self.t0
         clinks = (cstep.Link * max(1, len(links)))()
+        saves = [_arr(L.n) for L in links]  # u_k of the predictor-corrector
         for j, L in enumerate(links):
             s_, d_ = L.src.slave, L.dst.slave
             clinks[j] = cstep.Link(cstep.fn_pointer(s_, "fmi2GetReal"), s_.component, cstep.fn_pointer(d_, "fmi2SetReal"),
-                                   d_.component, cstep.address(L.src_vr), cstep.address(L.dst_vr), L.n, cstep.address(L.buf))
+                                   d_.component, cstep.address(L.src_vr), cstep.address(L.dst_vr), L.n, cstep.address(L.buf),
+                                   cstep.address(saves[j]))
+        handles = dict((id(i), st) for i, st in states)
         csteps = (cstep.Stepper * len(insts))()
         for i, inst in enumerate(insts):
-            csteps[i] = cstep.Stepper(cstep.fn_pointer(inst.slave, "fmi2DoStep"), inst.slave.component)
+            st = handles.get(id(inst))
+            csteps[i] = cstep.Stepper(cstep.fn_pointer(inst.slave, "fmi2DoStep"), inst.slave.component,
+                                      cstep.fn_pointer(inst.slave, "fmi2GetFMUstate") if st is not None else None,
+                                      cstep.fn_pointer(inst.slave, "fmi2SetFMUstate") if st is not None else None,
+                                      ctypes.addressof(st) if st is not None else None)
         crecs = (cstep.Rec * max(1, len(self.rec)))()
         for r, (inst, vr, buf, view, sl) in enumerate(self.rec):
             crecs[r] = cstep.Rec(cstep.fn_pointer(inst.slave, "fmi2GetReal"), inst.slave.component, cstep.address(vr),
@@ -520,7 +528,7 @@ class Master:
         k, row = 0, 0
         while k <= K:
             k_end = min(K, k + chunk - 1)
-            run_c(0 if gs else 1, t0, h, k, k_end, K, self.record_every, clinks, len(links), csteps, len(insts),
+            run_c(cstep.ORDERING_CODES[self.ordering], t0, h, k, k_end, K, self.record_every, clinks, len(links), csteps, len(insts),
                   crecs, len(self.rec), data.ctypes.data, times.ctypes.data, data.shape[1], row, self.bound, out)
             k, row = out.k, out.row
             if out.kind != cstep.OK:
@@ -538,6 +546,9 @@ class Master:
             inst, vr, buf, view, sl = self.rec[out.index]
             return self._rec_blowup(inst, view, sl, t)
         inst = insts[out.index]
+        if out.kind in (cstep.GETSTATE, cstep.SETSTATE):
+            fname = "fmi2GetFMUstate" if out.kind == cstep.GETSTATE else "fmi2SetFMUstate"
+            return f"{inst.name} ({os.path.basename(inst.spec.fmu)}): {fname} returned {status} at t = {t:.10g} s"
         return (f"{inst.name} ({os.path.basename(inst.spec.fmu)}): fmi2DoStep returned "
                 f"{status} at t = {t:.10g} s (step to {t + self.h:.10g} s)")
 

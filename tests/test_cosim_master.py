@@ -194,7 +194,8 @@ def test_orderings_converge(tmp_path, cache, reference_2s, ordering, h):
 # the compiled inner loop (cosim/c/stepper.c) against the Python reference loop
 
 
-@pytest.mark.parametrize("ordering, h, t_end", [("gauss-seidel", 1e-3, 2.0), ("jacobi", 2e-4, 1.0)])
+@pytest.mark.parametrize("ordering, h, t_end", [("gauss-seidel", 1e-3, 2.0), ("jacobi", 2e-4, 1.0),
+                                                ("gauss-seidel-pc", 2e-4, 1.0)])
 def test_compiled_loop_is_bit_identical_to_python_loop(ordering, h, t_end):
     from robofmu.cosim import cstep
     from robofmu.cosim.fmucache import fmu_for

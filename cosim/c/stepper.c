@@ -1,4 +1,5 @@
-/* robofmu.cosim stepper: the master's inner loop in C, for the Gauss-Seidel and Jacobi orderings.
+/* robofmu.cosim stepper: the master's inner loop in C, for its three orderings (Gauss-Seidel,
+ * Jacobi, Gauss-Seidel predictor-corrector).
  *
  * fmpy loads, instantiates, initializes and wires the FMUs; Python hands this loop the fmi2
  * function pointers fmpy resolved plus preallocated buffers, and it performs exactly the calls the
@@ -11,6 +12,8 @@
 typedef int (*rf_get_t)(void *, const unsigned int *, size_t, double *);
 typedef int (*rf_set_t)(void *, const unsigned int *, size_t, const double *);
 typedef int (*rf_step_t)(void *, double, double, int);
+typedef int (*rf_getstate_t)(void *, void **);
+typedef int (*rf_setstate_t)(void *, void *);
 
 typedef struct {
     rf_get_t get;
@@ -21,11 +24,15 @@ typedef struct {
     const unsigned int *dvr;
     size_t n;
     double *buf;
+    double *save; /* predictor-corrector: the inputs u_k of this link */
 } rf_link;
 
 typedef struct {
     rf_step_t step;
     void *comp;
+    rf_getstate_t getstate; /* predictor-corrector only */
+    rf_setstate_t setstate;
+    void **state; /* where fmi2GetFMUstate keeps this instance's state (owned by Python) */
 } rf_stepper;
 
 typedef struct {
@@ -37,7 +44,9 @@ typedef struct {
     double *buf;
 } rf_rec;
 
-enum { RF_OK = 0, RF_GET = 1, RF_SET = 2, RF_LINK_BOUND = 3, RF_REC_GET = 4, RF_REC_BOUND = 5, RF_STEP = 6 };
+enum { RF_OK = 0, RF_GET = 1, RF_SET = 2, RF_LINK_BOUND = 3, RF_REC_GET = 4, RF_REC_BOUND = 5, RF_STEP = 6,
+       RF_GETSTATE = 7, RF_SETSTATE = 8 };
+enum { RF_GAUSS_SEIDEL = 0, RF_JACOBI = 1, RF_GAUSS_SEIDEL_PC = 2 };
 
 typedef struct {
     long k;      /* step index reached (the one that failed, or k_end + 1 when done) */
@@ -80,13 +89,45 @@ static int record(const rf_rec *recs, int nrecs, double *data, double *times, si
     return 0;
 }
 
-/* jacobi = 0: Gauss-Seidel (links in feedthrough order, each get immediately followed by its set);
- * jacobi = 1: all gets, record, then all sets.  Time is t0 + k*h. */
-__attribute__((visibility("default"))) void rf_run(int jacobi, double t0, double h, long k, long k_end, long K,
+static int step_all(const rf_stepper *st, int n, double t, double h, rf_outcome *out) {
+    for (int i = 0; i < n; ++i) {
+        int s = st[i].step(st[i].comp, t, h, 1);
+        if (s > 1) {
+            out->kind = RF_STEP, out->index = i, out->status = s;
+            return 1;
+        }
+    }
+    return 0;
+}
+
+/* Gauss-Seidel exchange without bound checks (the predictor's look-ahead). */
+static int exchange(const rf_link *links, int nlinks, rf_outcome *out) {
+    for (int j = 0; j < nlinks; ++j) {
+        const rf_link *L = &links[j];
+        int st = L->get(L->src, L->svr, L->n, L->buf);
+        if (st > 1) {
+            out->kind = RF_GET, out->index = j, out->status = st;
+            return 1;
+        }
+        st = L->set(L->dst, L->dvr, L->n, L->buf);
+        if (st > 1) {
+            out->kind = RF_SET, out->index = j, out->status = st;
+            return 1;
+        }
+    }
+    return 0;
+}
+
+/* ordering RF_GAUSS_SEIDEL: links in feedthrough order, each get immediately followed by its set;
+ * RF_JACOBI: all gets, record, then all sets; RF_GAUSS_SEIDEL_PC: Gauss-Seidel, then per step:
+ * save the FMU states, step, exchange at t + h, restore, set the averaged inputs, step again.
+ * Time is t0 + k*h. */
+__attribute__((visibility("default"))) void rf_run(int ordering, double t0, double h, long k, long k_end, long K,
                                                    long record_every, const rf_link *links, int nlinks,
                                                    const rf_stepper *steppers, int nsteppers, const rf_rec *recs,
                                                    int nrecs, double *data, double *times, size_t ncols, long row,
                                                    double bound, rf_outcome *out) {
+    int jacobi = ordering == RF_JACOBI;
     out->kind = RF_OK, out->index = out->element = out->status = 0;
     for (; k <= k_end; ++k) {
         double t = t0 + (double)k * h;
@@ -131,13 +172,35 @@ __attribute__((visibility("default"))) void rf_run(int jacobi, double t0, double
             out->k = k + 1;
             return;
         }
-        for (int i = 0; i < nsteppers; ++i) {
-            int st = steppers[i].step(steppers[i].comp, t, h, 1);
-            if (st > 1) {
-                out->kind = RF_STEP, out->index = i, out->status = st;
-                return;
+        if (ordering == RF_GAUSS_SEIDEL_PC) {
+            for (int j = 0; j < nlinks; ++j)
+                for (size_t i = 0; i < links[j].n; ++i) links[j].save[i] = links[j].buf[i];
+            for (int i = 0; i < nsteppers; ++i) {
+                int st = steppers[i].getstate(steppers[i].comp, steppers[i].state);
+                if (st > 1) {
+                    out->kind = RF_GETSTATE, out->index = i, out->status = st;
+                    return;
+                }
+            }
+            if (step_all(steppers, nsteppers, t, h, out) || exchange(links, nlinks, out)) return;
+            for (int i = 0; i < nsteppers; ++i) {
+                int st = steppers[i].setstate(steppers[i].comp, *steppers[i].state);
+                if (st > 1) {
+                    out->kind = RF_SETSTATE, out->index = i, out->status = st;
+                    return;
+                }
+            }
+            for (int j = 0; j < nlinks; ++j) {
+                const rf_link *L = &links[j];
+                for (size_t i = 0; i < L->n; ++i) L->buf[i] = 0.5 * (L->save[i] + L->buf[i]);
+                int st = L->set(L->dst, L->dvr, L->n, L->buf);
+                if (st > 1) {
+                    out->kind = RF_SET, out->index = j, out->status = st;
+                    return;
+                }
             }
         }
+        if (step_all(steppers, nsteppers, t, h, out)) return;
     }
     out->k = k, out->row = row;
 }
