@@ -141,19 +141,27 @@ def _refs(file, key, v, pairs: bool):
     return [list(i) if pairs else i for i in v]
 
 
+def load_toml(file: str, what: str, sections: set, error=None) -> dict:
+    """A TOML file as a dict; a missing file, bad TOML or an unknown section raises `error`
+    (ScenarioError by default) naming the file."""
+    error = error or ScenarioError
+    try:
+        with open(file, "rb") as fh:
+            d = tomllib.load(fh)
+    except FileNotFoundError:
+        raise error(file, "file", file, f"{what} file not found") from None
+    except tomllib.TOMLDecodeError as e:
+        raise error(file, "file", file, f"not valid TOML: {e}") from None
+    for k in d:
+        if k not in sections:
+            raise error(file, k, d[k], f"unknown section; known: {sorted(sections)}")
+    return d
+
+
 def parse_scenario(path: str) -> Scenario:
     """Read and check a scenario file (everything that can be checked without the FMUs)."""
     file = str(path)
-    try:
-        with open(path, "rb") as fh:
-            d = tomllib.load(fh)
-    except FileNotFoundError:
-        raise ScenarioError(file, "file", file, "scenario file not found") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ScenarioError(file, "file", file, f"not valid TOML: {e}") from None
-    for k in d:
-        if k not in TOP_KEYS:
-            raise ScenarioError(file, k, d[k], f"unknown section; known: {sorted(TOP_KEYS)}")
+    d = load_toml(file, "scenario", TOP_KEYS)
     sc = _table(file, "scenario", d.get("scenario", {}))
     for k in sc:
         if k not in SCENARIO_KEYS:

@@ -42,12 +42,7 @@ import numpy as np
 
 from ..codegen.errors import RobofmuError
 from .fmucache import fmu_for
-from .scenario import ScenarioError, parse_scenario, simulate_scenario
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+from .scenario import ScenarioError, load_toml, parse_scenario, simulate_scenario
 
 SWEEP_KEYS = {"base", "controllers", "stop_time", "step", "ordering"}
 TOP_KEYS = {"sweep", "grid", "list", "random"}
@@ -79,16 +74,7 @@ def _check_key(file, where, key):
 def load_sweep(path: str) -> dict:
     """Parse and check a sweep file; returns {"scenario", "points", "labels", "overrides", ...}."""
     file = str(path)
-    try:
-        with open(path, "rb") as fh:
-            d = tomllib.load(fh)
-    except FileNotFoundError:
-        raise SweepError(file, "file", path, "sweep file not found") from None
-    except tomllib.TOMLDecodeError as e:
-        raise SweepError(file, "file", path, f"not valid TOML: {e}") from None
-    for k in d:
-        if k not in TOP_KEYS:
-            raise SweepError(file, k, d[k], f"unknown section; known: {sorted(TOP_KEYS)}")
+    d = load_toml(file, "sweep", TOP_KEYS, SweepError)
     sw = d.get("sweep", {})
     for k in sw:
         if k not in SWEEP_KEYS:
