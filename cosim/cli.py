@@ -102,6 +102,12 @@ def _cmd_sweep(args) -> int:
     return 0
 
 
+def _cmd_mcu(args) -> int:
+    from ..codegen.mcu import cli_mcu
+
+    return cli_mcu(args.controller, args.real, args.target, args.out, config=args.config, dt=args.dt)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="robofmu", description="Robot models and controllers -> C -> FMI 2.0 CS FMUs -> co-simulation")
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -148,6 +154,15 @@ def main(argv=None) -> int:
     sw.add_argument("--scheduler", help="tcp://HOST:PORT of a running Dask scheduler")
     sw.add_argument("--quiet", action="store_true")
     sw.set_defaults(func=_cmd_sweep)
+
+    mc = sub.add_parser("mcu", help="standalone microcontroller C library of a controller, cross-compiled and checked")
+    mc.add_argument("--controller", required=True, choices=("proposed", "comparison"))
+    mc.add_argument("--real", default="float", choices=("float", "double"))
+    mc.add_argument("--target", default="cortex-m4f", choices=("cortex-m4f", "cortex-m3"))
+    mc.add_argument("--out", required=True)
+    mc.add_argument("--config", help="build configuration TOML (default: the paper preset)")
+    mc.add_argument("--dt", type=float, default=1e-3, help="sample period [s]")
+    mc.set_defaults(func=_cmd_mcu)
 
     args = ap.parse_args(argv)
     try:
