@@ -65,19 +65,44 @@ def make_centres(dim: int, spec: dict | None = None) -> np.ndarray:
     return mu
 
 
-def rbf_basis(centres: np.ndarray) -> ca.Function:
-    """rbf_basis(Z[dim], eta) -> S[N]: one node written once and mapped over the N centres.
+def lattice_axes(centres: np.ndarray) -> list[np.ndarray] | None:
+    """The per-dimension levels if `centres` is exactly the lattice `lattice_centres` builds (same
+    order: the last dimension varies fastest), else None."""
+    dim, N = centres.shape
+    axes = [np.unique(centres[d]) for d in range(dim)]
+    if int(np.prod([a.size for a in axes])) != N:
+        return None
+    full = np.array(list(itertools.product(*axes))).T
+    return axes if np.array_equal(full, centres) else None
 
-    The node Function is SX; the map keeps generated C a loop over nodes instead of N unrolled copies.
+
+def rbf_basis(centres: np.ndarray) -> ca.Function:
+    """rbf_basis(Z[dim], eta) -> S[N], S_j = exp(-||Z - mu_j||^2 / eta^2).
+
+    On a lattice (the default layout) the Gaussian separates:
+    S_j = prod_d exp(-(Z_d - mu_jd)^2 / eta^2), so S is the Kronecker product of one short vector per
+    dimension (2 levels x 8 inputs: 16 exponentials and 496 products instead of 256 exponentials of
+    8-term sums).  Other layouts write one node once and map it over the N centres, which keeps the
+    generated C a loop over nodes instead of N unrolled copies.
     """
     dim, N = centres.shape
+    Z = ca.MX.sym("Z", dim)
+    E = ca.MX.sym("eta")
+    axes = lattice_axes(centres)
+    if axes is not None:
+        z = ca.SX.sym("Z", dim)
+        eta = ca.SX.sym("eta")
+        factors = [ca.exp(-((z[d] - ca.DM(axes[d])) ** 2) / (eta * eta)) for d in range(dim)]
+        S = factors[0]
+        for f in factors[1:]:
+            S = ca.kron(S, f)
+        sep = ca.Function("rbf_lattice", [z, eta], [S], ["Z", "eta"], ["S"])
+        return ca.Function("rbf_basis", [Z, E], [sep(Z, E)], ["Z", "eta"], ["S"])
     z = ca.SX.sym("Z", dim)
     mu = ca.SX.sym("mu", dim)
     eta = ca.SX.sym("eta")
     d = z - mu
     node = ca.Function("rbf_node", [z, mu, eta], [ca.exp(-ca.dot(d, d) / (eta * eta))], ["Z", "mu", "eta"], ["s"])
     mapped = node.map(N, "serial")  # (Z broadcast, mu[dim x N], eta broadcast) -> s[1 x N]
-    Z = ca.MX.sym("Z", dim)
-    E = ca.MX.sym("eta")
     S = mapped(Z, ca.DM(centres), E).T
     return ca.Function("rbf_basis", [Z, E], [S], ["Z", "eta"], ["S"])
