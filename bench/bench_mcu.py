@@ -45,7 +45,7 @@ def bench_one(controller, real, target, work, samples, recording):
     }
 
 
-def stability(controllers, lo=1e-3, hi=2e-3, tol=0.01, T=40.0, bound=1e-2):
+def stability(controllers, lo=1e-3, hi=2e-3, tol=0.01, T=40.0, bound=1e-2, discretization="exponential-euler"):
     from robofmu.cosim.scenario import run_scenario
 
     out = {}
@@ -58,6 +58,7 @@ def stability(controllers, lo=1e-3, hi=2e-3, tol=0.01, T=40.0, bound=1e-2):
             with open(p, "w") as fh:
                 fh.write(f'[scenario]\nstop_time = {T}\nstep = {h!r}\nordering = "gauss-seidel"\n'
                          f'output_interval = {h!r}\nplots = []\n[build.plant]\nsubsteps = 4\n'
+                         f'[build.controller]\ndiscretization = "{discretization}"\n'
                          f'[controllers.{kind}]\nkind = "{kind}"\n')
             r = run_scenario(p, d, progress=False, quiet=True)
             s = r.summary["controllers"][kind]
@@ -74,7 +75,8 @@ def stability(controllers, lo=1e-3, hi=2e-3, tol=0.01, T=40.0, bound=1e-2):
                 a = h
             else:
                 b = h
-        out[kind] = {"stable": a, "unstable": b, "exported_limit": mcu.DT_MAX[kind]}
+        out[kind] = {"discretization": discretization, "stable": a, "unstable": b,
+                     "exported_limit": mcu.DT_MAX[(kind, discretization)]}
     return out
 
 

@@ -5,7 +5,8 @@
     [trajectory]     x_d(t): bias, amplitude, frequency, phase, step, step_time (per joint)
     [disturbance]    f(t):   same keys, 2 channels
     [plant]          q0, qd0, substeps
-    [controller]     K1, K2, Ks, gamma, sigma, eta, observer_gain, eps_bar, f_bar, boundary_layer, substeps
+    [controller]     K1, K2, Ks, gamma, sigma, eta, observer_gain, eps_bar, f_bar, boundary_layer, substeps,
+                     discretization ("rk4" | "exponential-euler")
     [controller.proposed] / [controller.comparison] / [controller.model-based]  per-controller overrides
     [network]        layout = "lattice" | "random" | "explicit", levels, nodes, low, high, seed, centres
 
@@ -28,7 +29,8 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 SECTIONS = {"arm", "model", "trajectory", "disturbance", "plant", "controller", "network"}
-CONTROLLER_KEYS = {"K1", "K2", "Ks", "gamma", "sigma", "eta", "observer_gain", "eps_bar", "f_bar", "boundary_layer", "substeps"}
+CONTROLLER_KEYS = {"K1", "K2", "Ks", "gamma", "sigma", "eta", "observer_gain", "eps_bar", "f_bar", "boundary_layer", "substeps",
+                   "discretization"}
 PLANT_KEYS = {"q0", "qd0", "substeps"}
 
 

@@ -35,6 +35,7 @@ from .robot import Arm, arm_parameters, paper_arm
 from .signals import SinusoidStep, paper_disturbance, paper_trajectory, signal_parameters, signal_with_derivatives, signal_expression
 
 KINDS = ("proposed", "comparison", "model-based")
+DISCRETIZATIONS = ("rk4", "exponential-euler")
 
 
 @dataclass(frozen=True)
@@ -56,7 +57,9 @@ class ControllerConfig:
     f_bar: tuple = (2.0, 2.5)  # comparison: bound on |f| per channel (paper's f: |f1| <= 2, |f2| <= 2.5)
     boundary_layer: float = 0.01  # comparison: 0 = sgn(z2); > 0: sat(z2 / boundary_layer) (docs/model.md)
     network: dict | None = None  # centre layout, see rbf.make_centres; None = 2-level lattice on [-1, 1]
-    substeps: int = 1  # RK4 substeps per communication step in `step`
+    substeps: int = 1  # substeps per communication step in `step`
+    discretization: str = "rk4"  # `step`: "rk4" (classic RK4, inputs held) or "exponential-euler" (one network
+    # evaluation per substep: the weights' linear law solved exactly with S(Z), z2 frozen, Euler for the rest)
 
     def validated(self) -> "ControllerConfig":
         validate_controller(self)
@@ -104,6 +107,8 @@ def validate_controller(c: ControllerConfig) -> None:
         raise ModelError("boundary_layer", c.boundary_layer, "must be >= 0 (0 = sign function)")
     if int(c.substeps) != c.substeps or c.substeps < 1:
         raise ModelError("substeps", c.substeps, "must be a positive integer")
+    if c.discretization not in DISCRETIZATIONS:
+        raise ModelError("discretization", c.discretization, f"unknown; known: {list(DISCRETIZATIONS)}")
     if c.trajectory.channels != n:
         raise ModelError("trajectory", c.trajectory.channels, f"needs {n} channels, one per joint")
     if c.disturbance.channels != 2:
@@ -197,7 +202,8 @@ def controller_block(cfg: ControllerConfig, name: str | None = None) -> Block:
         xi = x[k : k + n]
         k += n
     if uses_nn:
-        W = ca.reshape(x[k : k + N * n], N, n)
+        # one column (N weights) per joint, straight from the state vector (column-major W)
+        W = [x[k + i * N : k + (i + 1) * N] for i in range(n)]
         k += N * n
     if uses_observer:
         gam = x[k : k + n]
@@ -226,10 +232,12 @@ def controller_block(cfg: ControllerConfig, name: str | None = None) -> Block:
     if uses_nn:
         Z = ca.vertcat(q, qd, alpha, alpha_d)
         S = rbf_basis(centres)(Z, v["eta"])
-        nn = W.T @ S
+        nn = ca.vertcat(*[ca.dot(W[i], S) for i in range(n)])  # W^T S
         # (18): W_i' = -Gamma_i (S z2_i + sigma_i W_i), column i = joint i
-        Wd = -(S @ z2.T + W @ ca.diag(v["sigma"])) @ ca.diag(v["gamma"])
-        derivs.append(ca.vec(Wd))
+        # Written per column as vector-scalar operations, which CasADi turns into plain loops
+        # (generic matrix products over 256 x 2 cost ~10x more instructions on a microcontroller).
+        g, sg = v["gamma"], v["sigma"]
+        derivs.append(ca.vertcat(*[-g[i] * (S * z2[i] + sg[i] * W[i]) for i in range(n)]))
     if kind == "proposed":
         h = v["L0"] * qd
         omega_hat = gam + h
@@ -253,7 +261,7 @@ def controller_block(cfg: ControllerConfig, name: str | None = None) -> Block:
         ys.append(("S1", S1))
     if uses_nn:
         ys.append(("nn", nn))
-        ys.append(("W_norm", ca.sqrt(ca.sum1(W * W)).T))
+        ys.append(("W_norm", ca.vertcat(*[ca.sqrt(ca.dot(W[i], W[i])) for i in range(n)])))
     if uses_observer:
         ys.append(("omega_hat", omega_hat))
 
@@ -292,9 +300,42 @@ def controller_block(cfg: ControllerConfig, name: str | None = None) -> Block:
         "comparison": "adaptive RBF-network controller of the paper's ref. [6] (Section 4)",
         "model-based": "model-based controller tau_0 (eq. 13) with nominal model and known disturbance",
     }[kind]
+    if cfg.discretization == "rk4":
+        step = rk4_step(deriv, cfg.substeps, f"{pre}_step")
+    else:
+        # Exponential Euler: over one (sub)step with S(Z) and z2 frozen at its start, the adaptive
+        # law (18) W_i' = -gamma_i sigma_i W_i - gamma_i S z2_i is linear with constant input, so
+        #   W_i(t + h) = a_i W_i - (1 - a_i) / sigma_i S z2_i,  a_i = exp(-gamma_i sigma_i h)
+        # (-gamma_i h S z2_i for sigma_i = 0).  The integral and the observer state take an Euler
+        # step; neither feeds back on itself with the measurement held (gamma_obs' does not depend
+        # on gamma_obs), so the update is stable for any h on its own.  One network evaluation per
+        # substep instead of RK4's four.
+        h = ca.MX.sym("h")
+        parts, k = [], 0
+        if uses_integral:
+            parts.append(xi + h * z1)
+        if uses_nn:
+            gs = v["gamma"] * v["sigma"]
+            a = ca.exp(-gs * h)
+            c = ca.if_else(v["sigma"] > 0, -ca.expm1(-gs * h) / ca.fmax(v["sigma"], 1e-300), v["gamma"] * h)
+            parts.append(ca.vertcat(*[a[i] * W[i] - S * (c[i] * z2[i]) for i in range(n)]))
+        if uses_observer:
+            parts.append(gam + h * derivs[-1])
+        one = ca.Function(f"{pre}_step" if cfg.substeps == 1 else f"{pre}_ee", [t, h, x, u, p], [ca.vertcat(*parts)],
+                          ["t", "h", "x", "u", "p"], ["x_next"])
+        if cfg.substeps == 1:
+            step = one  # no wrapper: saves a state-sized work buffer on a microcontroller
+        else:
+            T, H, X, U, P = ca.MX.sym("t"), ca.MX.sym("h"), ca.MX.sym("x", nx), ca.MX.sym("u", 2 * n), ca.MX.sym("p", lay.size)
+            dt = H / cfg.substeps
+            xk = X
+            for j in range(int(cfg.substeps)):
+                xk = one(T + j * dt, dt, xk, U, P)
+            step = ca.Function(f"{pre}_step", [T, H, X, U, P], [xk], ["t", "h", "x", "u", "p"], ["x_next"])
     blk = Block(name, descr, states, inputs, outputs, lay.signals(), init, output, deriv,
-                rk4_step(deriv, cfg.substeps, f"{pre}_step"),
-                options={"kind": kind, "n": n, "nodes": N, "substeps": int(cfg.substeps)})
+                step,
+                options={"kind": kind, "n": n, "nodes": N, "substeps": int(cfg.substeps),
+                         "discretization": cfg.discretization})
     blk.check()
     blk.layout = lay
     blk.centres = centres

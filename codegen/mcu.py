@@ -18,7 +18,7 @@ target's tau with the host's (double: 1e-12 relative; float: `float_tolerance`).
 """
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import math
 import os
 import re
@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from .block import Block, layout_slices
+from .block import Block
 from .cgen import dense_function
 from .config import BuildConfig, load_config
 from .errors import RobofmuError
@@ -44,7 +44,11 @@ INSTALL_HINT = "apt-get install -y gcc-arm-none-eabi libnewlib-arm-none-eabi qem
 # zero-order hold, controller = block.step) stays stable, measured by bisection with the FMU
 # co-simulation (bench/bench_mcu.py --stability, docs/mcu.md): bounded and max|z1| on [30, 40] s
 # < 1e-2 rad.  The limits below are the measured limits rounded down.
-DT_MAX = {"proposed": 1.4e-3, "comparison": 1.2e-3}
+# Largest sample period at which the closed loop (plant on RK4 substeps, tau held over the sample)
+# stays bounded and tracking, per (controller, discretization) (bench/bench_mcu.py --stability).
+DT_MAX = {("proposed", "rk4"): 1.4e-3, ("comparison", "rk4"): 1.2e-3,
+          ("proposed", "exponential-euler"): 1.39e-3, ("comparison", "exponential-euler"): 1.2e-3}
+DEFAULT_DISCRETIZATION = "exponential-euler"  # one network evaluation per sample (docs/mcu.md)
 DOUBLE_RTOL = 1e-12
 INSTRUCTIONS_PER_TICK = 40.0  # QEMU -icount shift=0 (1 ns per instruction), SysTick at 25 MHz
 FLOAT_EPS = 2.0**-24  # unit roundoff of IEEE single
@@ -105,6 +109,10 @@ class McuExport:
     p_default: np.ndarray = field(repr=False, default=None)
 
     @property
+    def discretization(self) -> str:
+        return self.block.options["discretization"]
+
+    @property
     def c_files(self) -> list[str]:
         return [f for f in self.files if f.endswith(".c")]
 
@@ -124,17 +132,17 @@ def _check_choice(what: str, value, known) -> None:
         raise McuInputError(f"{what} = {value!r}: unknown; known: {list(known)}")
 
 
-def check_dt(controller: str, dt: float) -> float:
+def check_dt(controller: str, dt: float, discretization: str = DEFAULT_DISCRETIZATION) -> float:
     try:
         dt = float(dt)
     except (TypeError, ValueError):
         raise McuInputError(f"dt = {dt!r}: must be a number of seconds") from None
     if not (math.isfinite(dt) and dt > 0):
         raise McuInputError(f"dt = {dt!r}: the sample period must be a finite time > 0 s")
-    lim = DT_MAX[controller]
+    lim = DT_MAX[(controller, discretization)]
     if dt > lim:
         raise McuStabilityError(
-            f"dt = {dt:g} s: the closed loop with the {controller} controller (RK4 state update, tau held "
+            f"dt = {dt:g} s: the closed loop with the {controller} controller ({discretization} state update, tau held "
             f"over the sample) is unstable beyond {lim:g} s (measured, docs/mcu.md); use a sample period "
             f"<= {lim:g} s, e.g. the default 1e-3 s (1 kHz)")
     return dt
@@ -215,14 +223,25 @@ def _layout_macros(uname: str, tag: str, signals) -> str:
     return "\n".join(lines)
 
 
-def mcu_block(controller: str, config=None) -> Block:
-    """The controller Block the library (and the controller FMU) is generated from."""
+def mcu_block(controller: str, config=None, discretization: str | None = None) -> Block:
+    """The controller Block the library is generated from.
+
+    The discretization is `discretization`, else the config's `[controller] discretization`, else
+    exponential Euler (one network evaluation per sample).  A controller FMU built from a config with
+    the same `[controller] discretization` computes exactly what the library computes.
+    """
     _check_choice("controller", controller, CONTROLLERS)
-    return _resolve_config(config).controller_block(controller)
+    cfg = _resolve_config(config)
+    d = discretization or cfg.per_controller.get(controller, {}).get("discretization") \
+        or cfg.controller.get("discretization") or DEFAULT_DISCRETIZATION
+    cfg = dataclasses.replace(cfg, controller={**cfg.controller, "discretization": d},
+                              per_controller={k: {kk: vv for kk, vv in v.items() if kk != "discretization"}
+                                              for k, v in cfg.per_controller.items()})
+    return cfg.controller_block(controller)
 
 
 def export_mcu(controller: str, real: str, target: str, out_dir: str, config=None, dt: float = 1e-3,
-               name: str | None = None, compile_check: bool = True) -> McuExport:
+               name: str | None = None, compile_check: bool = True, discretization: str | None = None) -> McuExport:
     """Write the embedded C library for `controller` into out_dir (see module docstring).
 
     compile_check: compile it with arm-none-eabi-gcc for `target` and fail on any warning (needs the
@@ -231,7 +250,8 @@ def export_mcu(controller: str, real: str, target: str, out_dir: str, config=Non
     _check_choice("controller", controller, CONTROLLERS)
     _check_choice("real", real, REALS)
     _check_choice("target", target, TARGETS)
-    dt = check_dt(controller, dt)
+    block = mcu_block(controller, config, discretization)
+    dt = check_dt(controller, dt, block.options["discretization"])
     if not out_dir:
         raise McuInputError("out_dir: an explicit output directory is required")
     name = name or f"rf_{controller}"
@@ -239,7 +259,6 @@ def export_mcu(controller: str, real: str, target: str, out_dir: str, config=Non
         raise McuInputError(f"name = {name!r}: not a C identifier")
     if compile_check:
         require_tool("arm-none-eabi-gcc")
-    block = mcu_block(controller, config)
     out_dir = os.path.abspath(out_dir)
     os.makedirs(out_dir, exist_ok=True)
     cg = f"{name}_cg"
@@ -272,7 +291,7 @@ def export_mcu(controller: str, real: str, target: str, out_dir: str, config=Non
         "DISC": f"classic RK4, {subs} substep(s) per sample, inputs held",
         "NQ": str(n), "NX": str(sizes["nx"]), "NU": str(sizes["nu"]), "NP": str(sizes["np"]), "NY": str(sizes["ny"]),
         "SZ_ARG": str(sizes["sz_arg"]), "SZ_RES": str(sizes["sz_res"]), "SZ_IW": str(sizes["sz_iw"]),
-        "SZ_W": str(sizes["sz_w"]), "DT_DEFAULT": repr(dt), "DT_MAX": repr(DT_MAX[controller]),
+        "SZ_W": str(sizes["sz_w"]), "DT_DEFAULT": repr(dt), "DT_MAX": repr(DT_MAX[(controller, block.options["discretization"])]),
         "X_LAYOUT": _layout_macros(uname, "X", block.states),
         "P_LAYOUT": _layout_macros(uname, "P", block.parameters),
         "Y_LAYOUT": _layout_macros(uname, "Y", block.outputs),
@@ -523,7 +542,7 @@ def write_pil_data(exp: McuExport, t, q, qd, tau_ref, tol, out_dir: str) -> list
          f"#define PIL_DT {_fmt(exp.dt, exp.real)}\n"
          f"extern const {rt} pil_t[{K}];\nextern const {rt} pil_q[{K}][{n}];\nextern const {rt} pil_qd[{K}][{n}];\n"
          f"extern const double pil_tau_ref[{K}][{n}];\nextern const double pil_tol[{K}];\n#endif\n")
-    c = (f"#include \"pil_data.h\"\n" + _c_array("pil_t", rt, t, exp.real) + _c_array("pil_q", rt, q, exp.real)
+    c = ("#include \"pil_data.h\"\n" + _c_array("pil_t", rt, t, exp.real) + _c_array("pil_q", rt, q, exp.real)
          + _c_array("pil_qd", rt, qd, exp.real) + _c_array("pil_tau_ref", "double", tau_ref, "double")
          + _c_array("pil_tol", "double", tol, "double"))
     ph, pc = os.path.join(out_dir, "pil_data.h"), os.path.join(out_dir, "pil_data.c")
@@ -742,10 +761,11 @@ def section_sizes(objects: list[str]) -> dict:
 # CLI
 
 
-def cli_mcu(controller: str, real: str, target: str, out: str, config: str | None = None, dt: float = 1e-3) -> int:
+def cli_mcu(controller: str, real: str, target: str, out: str, config: str | None = None, dt: float = 1e-3,
+            discretization: str | None = None) -> int:
     """`robofmu mcu`: export, compile-check for the target, print files and sizes.  0 ok, 2 error."""
     try:
-        exp = export_mcu(controller, real, target, out, config=config, dt=dt)
+        exp = export_mcu(controller, real, target, out, config=config, dt=dt, discretization=discretization)
         lib = compile_library(exp, cross=True, werror=True)
         sz = section_sizes(lib["objects"])
     except RobofmuError as e:
@@ -753,23 +773,7 @@ def cli_mcu(controller: str, real: str, target: str, out: str, config: str | Non
         return 2
     for f in exp.files:
         print(f)
-    print(f"{exp.name}: {controller}, {real}, {target}, dt = {exp.dt:g} s (max {DT_MAX[controller]:g} s); "
+    print(f"{exp.name}: {controller}, {real}, {target}, dt = {exp.dt:g} s (max {DT_MAX[(controller, exp.discretization)]:g} s, {exp.discretization}); "
           f"flash {sz['text'] + sz['data']} B, instance sizeof({exp.name}_t) = {exp.state_bytes()} B, "
           f"worst frame {max(lib['stack_usage'].values(), default=0)} B")
     return 0
-
-
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="robofmu mcu", description="export a controller as an embedded C library")
-    ap.add_argument("--controller", required=True, choices=CONTROLLERS)
-    ap.add_argument("--real", default="float", choices=REALS)
-    ap.add_argument("--target", default="cortex-m4f", choices=list(TARGETS))
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--config", default=None)
-    ap.add_argument("--dt", type=float, default=1e-3)
-    a = ap.parse_args(argv)
-    return cli_mcu(a.controller, a.real, a.target, a.out, a.config, a.dt)
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

@@ -105,7 +105,8 @@ def _cmd_sweep(args) -> int:
 def _cmd_mcu(args) -> int:
     from ..codegen.mcu import cli_mcu
 
-    return cli_mcu(args.controller, args.real, args.target, args.out, config=args.config, dt=args.dt)
+    return cli_mcu(args.controller, args.real, args.target, args.out, config=args.config, dt=args.dt,
+                   discretization=args.discretization)
 
 
 def main(argv=None) -> int:
@@ -162,6 +163,8 @@ def main(argv=None) -> int:
     mc.add_argument("--out", required=True)
     mc.add_argument("--config", help="build configuration TOML (default: the paper preset)")
     mc.add_argument("--dt", type=float, default=1e-3, help="sample period [s]")
+    mc.add_argument("--discretization", choices=("exponential-euler", "rk4"),
+                    help="controller state update (default: the config's, else exponential-euler)")
     mc.set_defaults(func=_cmd_mcu)
 
     args = ap.parse_args(argv)

@@ -204,3 +204,28 @@ def test_unknown_controller_and_wrong_sized_parameter():
     assert "expected 2 values" in str(e.value)
     with pytest.raises(ModelError, match="unknown parameter"):
         b.params_with(K9=1.0)
+
+
+def test_exponential_euler_step_is_its_closed_form():
+    """W_i(t+h) = a_i W_i - (1 - a_i)/sigma_i S z2_i with a_i = exp(-gamma_i sigma_i h); Euler for xi and
+    the observer state; and one step agrees with RK4 to O(h^2)."""
+    b = controller_block(controller_config("proposed", discretization="exponential-euler"))
+    r = controller_block(controller_config("proposed"))
+    sl = b.xslices()
+    t, x, u, p = _random_point(b)
+    y = _y(b, t, x, u, p)
+    xdot = np.asarray(b.deriv(t, x, u, p)).ravel()
+    for h in (1e-3, 1e-4):
+        xn = np.asarray(b.step(t, h, x, u, p)).ravel()
+        assert np.allclose(xn[sl["xi"]], x[sl["xi"]] + h * y["z1"], rtol=1e-14, atol=1e-15)
+        assert np.allclose(xn[sl["gamma_obs"]], x[sl["gamma_obs"]] + h * xdot[sl["gamma_obs"]], rtol=1e-13, atol=1e-12)
+        W = x[sl["W"]].reshape(256, 2, order="F")
+        q, qd = u[:2], u[2:]
+        S = _rbf_numpy(np.concatenate([q, qd, y["alpha"], y["alpha_dot"]]), 10.0)
+        a = np.exp(-0.1 * 0.2 * h)
+        Wn = a * W - (1 - a) / 0.2 * np.outer(S, y["z2"])
+        assert np.allclose(xn[sl["W"]], Wn.ravel(order="F"), rtol=1e-12, atol=1e-15)
+    e = [np.max(np.abs(np.asarray(b.step(t, h, x, u, p) - r.step(t, h, x, u, p)))) for h in (1e-3, 1e-4)]
+    assert 50 < e[0] / e[1] < 200  # local error O(h^2)
+    with pytest.raises(ModelError, match="discretization"):
+        controller_config("proposed", discretization="euler")

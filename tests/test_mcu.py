@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from robofmu.codegen import mcu
+from robofmu.cosim.cli import main as cli_main
 from robofmu.codegen.errors import RobofmuError
 
 HAVE_ARM = shutil.which("arm-none-eabi-gcc") is not None
@@ -136,12 +137,12 @@ def test_library_rejects_bad_dt_and_nan(tmp_path):
 
 def test_cli(tmp_path, capsys):
     if not HAVE_ARM:
-        assert mcu.main(["--controller", "proposed", "--out", str(tmp_path)]) == 2
+        assert cli_main(["mcu", "--controller", "proposed", "--out", str(tmp_path)]) == 2
         return
-    assert mcu.main(["--controller", "comparison", "--real", "float", "--target", "cortex-m3", "--out", str(tmp_path)]) == 0
+    assert cli_main(["mcu", "--controller", "comparison", "--real", "float", "--target", "cortex-m3", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "rf_comparison.h" in out and "flash" in out
-    assert mcu.main(["--controller", "proposed", "--dt", "0.01", "--out", str(tmp_path)]) == 2
+    assert cli_main(["mcu", "--controller", "proposed", "--dt", "0.01", "--out", str(tmp_path)]) == 2
 
 
 @needs_qemu
@@ -152,3 +153,23 @@ def test_qemu_closed_loop_float_m4f(tmp_path):
     assert r["max_abs_dq"] < 1e-6  # measured 7.2e-9 rad
     for a, b in zip(r["max_abs_z1_target_late"], r["max_abs_z1_host_late"]):
         assert abs(a - b) <= 0.01 * b  # measured 1e-5 relative
+
+
+def test_exponential_euler_fmu_variant_computes_what_the_library_computes(tmp_path, recording):
+    """The microcontroller's discretization as a controller FMU: co-simulated through fmpy (Gauss-Seidel,
+    1 ms, as the library runs), its tau equals the host closed loop the PIL tests replay."""
+    from robofmu.cosim.scenario import run_scenario
+
+    assert mcu.mcu_block("proposed").options["discretization"] == "exponential-euler"
+    scen = tmp_path / "ee.toml"
+    scen.write_text('[scenario]\nstop_time = 2.0\nstep = 1e-3\nordering = "gauss-seidel"\n'
+                    '[build.controller]\ndiscretization = "exponential-euler"\n[controllers.proposed]\n')
+    res = run_scenario(str(scen), str(tmp_path / "out"), fmu_cache_dir=str(tmp_path / "fmus"), progress=False, quiet=True)
+    tau = res.runs["proposed"].get("proposed", "tau")[:-1]  # t_0 .. t_{K-1}, as recorded
+    assert tau.shape == recording.tau.shape
+    rel = np.abs(tau - recording.tau).max() / np.abs(recording.tau).max()
+    assert rel <= 1e-12, rel
+    # the default (RK4) controller FMU is a different discretization: the same check fails on it
+    scen.write_text(scen.read_text().replace("exponential-euler", "rk4"))
+    rk = run_scenario(str(scen), str(tmp_path / "out2"), fmu_cache_dir=str(tmp_path / "fmus"), progress=False, quiet=True)
+    assert np.abs(rk.runs["proposed"].get("proposed", "tau")[:-1] - recording.tau).max() / np.abs(recording.tau).max() > 1e-6
