@@ -33,12 +33,21 @@ class Signal:
     description: str = ""
     start: tuple[float, ...] | None = None  # parameters and inputs: default values, len == size
     shape: tuple[int, int] | None = None  # a matrix stored column-major (CasADi's order); None: a vector
+    min: tuple[float, ...] | None = None  # per element, len == size (None: unbounded)
+    max: tuple[float, ...] | None = None
+    nominal: tuple[float, ...] | None = None
+    variability: str | None = None  # parameters: "fixed" (default) or "tunable"
+    display_unit: str | None = None
 
     def __post_init__(self):
         if self.shape is not None and self.shape[0] * self.shape[1] != self.size:
             raise ValueError(f"signal {self.name}: shape {self.shape} does not hold {self.size} elements")
-        if self.start is not None and len(self.start) != self.size:
-            raise ValueError(f"signal {self.name}: {len(self.start)} start values for size {self.size}")
+        for attr in ("start", "min", "max", "nominal"):
+            v = getattr(self, attr)
+            if v is not None and len(v) != self.size:
+                raise ValueError(f"signal {self.name}: {len(v)} {attr} values for size {self.size}")
+        if self.variability not in (None, "fixed", "tunable"):
+            raise ValueError(f"signal {self.name}: variability {self.variability!r} is not fixed or tunable")
 
     def start_array(self) -> np.ndarray:
         if self.start is None:
@@ -88,6 +97,7 @@ class Block:
     deriv: ca.Function
     step: ca.Function
     options: dict = field(default_factory=dict)  # structural build options, recorded for the spec/GUID
+    model: object = None  # the declaration (robofmu.codegen.model.Model) the Block was compiled from
     # what the Block was built from, for post-processing and tests (not part of the contract)
     layout: object = None  # the ParamLayout behind `parameters`
     arm_functions: object = None  # plant: the ArmFunctions its equations use

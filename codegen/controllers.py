@@ -26,7 +26,7 @@ import casadi as ca
 import numpy as np
 
 from .block import Block, Signal
-from .blocks_common import rk4_step
+from .integrators import rk4_step
 from .dynamics import build_arm_functions
 from .errors import ModelError
 from .params import ParamLayout

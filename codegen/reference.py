@@ -17,7 +17,7 @@ import casadi as ca
 import numpy as np
 
 from .block import Block
-from .blocks_common import rk4_step
+from .integrators import rk4_step
 from .errors import ModelError
 
 JIT_OPTS = {"jit": True, "compiler": "shell", "jit_cleanup": True,
