@@ -112,6 +112,7 @@ class Model:
         self.substeps = 1
         self.integrator_label = None
         self.options: dict = {}  # structural choices, recorded in the FMU (GUID) and build reports
+        self.data: dict = {}  # application objects the model was built from (not part of any FMU)
         self.meta = _Meta(author, version, license, copyright)
         self.set_integrator(integrator, substeps)
 
@@ -422,14 +423,20 @@ class Model:
                          f"not a state of model {self.name} (states: {[v.name for v in self.of_kind('state')]})")
 
     def _check_uses(self, what, expr, allowed):
-        for s in ca.symvar(expr):
-            if not any(isinstance(s, type(a)) and s.shape == a.shape and ca.is_equal(s, a) for a in allowed):
-                nm = s.name()
-                kinds = [k for k in KINDS if (k, nm) in self.variables]
-                hint = (f"; {nm} is a {kinds[0]} that is not allowed here" if kinds else
-                        "; declare it with m.parameter/m.input/m.state") if nm != "step_size" else \
-                    "; step_size may appear in update equations only"
-                raise ModelError(f"{self.name}.{what}", nm, f"uses a symbol that is not a declared variable{hint}")
+        f = ca.Function("check_uses", allowed, [expr], {"allow_free": True})
+        free = f.free_sx() if self._sym is ca.SX else f.free_mx()
+        if free:
+            nm = free[0].name()
+            base = re.sub(r"_\d+$", "", nm) if self._sym is ca.SX else nm
+            kinds = [k for k in KINDS if (k, base) in self.variables]
+            if nm == "step_size":
+                hint = "; step_size may appear in update equations only"
+            elif kinds:
+                hint = f"; {base} is a {kinds[0]}, which is not allowed here"
+            else:
+                hint = "; declare it with m.parameter/m.input/m.state"
+            raise ModelError(f"{self.name}.{what}", base, f"uses a symbol that is not a declared variable of this "
+                             f"expression{hint}")
 
 
 def _short(a) -> str:

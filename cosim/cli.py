@@ -12,18 +12,16 @@ CONTROLLERS = ("proposed", "comparison", "model-based")
 
 
 def _cmd_reference(args) -> int:
-    from ..codegen.config import load_config
-    from ..codegen.reference import (closed_loop, closed_loop_signals, simulate_cvodes, simulate_rk4,
-                                     summary_metrics, write_results)
-    from .figures import paper_figures
+    from ..robots.config import load_config
+    from ..robots.reference import (closed_loop_signals, paper_loop, simulate_cvodes, simulate_rk4, summary_metrics,
+                                    write_results)
+    from ..robots.report import paper_figures
 
     cfg = load_config(args.config)
     kinds = args.controller or ["proposed", "comparison"]
     runs, summaries = {}, {}
-    plant = cfg.plant_block()
     for kind in kinds:
-        ctrl = cfg.controller_block(kind)
-        cl = closed_loop(plant, ctrl)
+        cl = paper_loop(cfg, kind)
         t0 = time.perf_counter()
         if args.rk4 is None:
             traj = simulate_cvodes(cl, args.t_end, args.dt_out, rtol=args.rtol, atol=args.atol)

@@ -3,12 +3,12 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from robofmu.codegen.controllers import KINDS, controller_block, controller_config
-from robofmu.codegen.dynamics import build_arm_functions
 from robofmu.codegen.errors import ModelError
-from robofmu.codegen.plant import plant_block
-from robofmu.codegen.rbf import make_centres
-from robofmu.codegen.robot import paper_arm
+from robofmu.robots.arm import paper_arm
+from robofmu.robots.controllers import KINDS, controller_block, controller_config
+from robofmu.robots.dynamics import build_arm_functions
+from robofmu.robots.plant import plant_block
+from robofmu.robots.rbf import make_centres
 
 from closed_form_2link import model as closed_form
 
@@ -20,11 +20,26 @@ def blocks():
     return {k: controller_block(controller_config(k)) for k in KINDS}
 
 
+def _trajectory(t):
+    """The paper's x_d(t) and its first two derivatives (Section 4)."""
+    return (np.array([0.14 * np.sin(0.5 * t), 0.14 * np.cos(0.5 * t)]),
+            np.array([0.07 * np.cos(0.5 * t), -0.07 * np.sin(0.5 * t)]),
+            np.array([-0.035 * np.sin(0.5 * t), -0.035 * np.cos(0.5 * t)]))
+
+
+def _force(t):
+    return np.array([np.sin(t) + 1, 2 * np.cos(t) + 0.5])
+
+
 def _random_point(b):
-    """A random controller state (non-zero weights), measurement, time and the default parameters."""
+    """A random controller state (non-zero weights), measurement, time and the default parameters;
+    the trajectory inputs follow the paper's x_d(t) (and the model-based controller gets the paper's f)."""
     x = RNG.normal(scale=0.3, size=b.nx)
-    u = np.concatenate([RNG.uniform(-0.5, 0.5, 2), RNG.uniform(-1, 1, 2)])
-    return float(RNG.uniform(0, 40)), x, u, b.p0()
+    t = float(RNG.uniform(0, 40))
+    u = np.concatenate([RNG.uniform(-0.5, 0.5, 2), RNG.uniform(-1, 1, 2), *_trajectory(t)])
+    if b.options["kind"] == "model-based":
+        u = np.concatenate([u, _force(t)])
+    return t, x, u, b.p0()
 
 
 def _y(b, t, x, u, p):
@@ -56,10 +71,8 @@ def test_proposed_torque_is_eq_27(blocks):
     for _ in range(5):
         t, x, u, p = _random_point(b)
         y = _y(b, t, x, u, p)
-        q, qd = u[:2], u[2:]
-        xd = np.array([0.14 * np.sin(0.5 * t), 0.14 * np.cos(0.5 * t)])
-        xdd = np.array([0.07 * np.cos(0.5 * t), -0.07 * np.sin(0.5 * t)])
-        xddd = np.array([-0.035 * np.sin(0.5 * t), -0.035 * np.cos(0.5 * t)])
+        q, qd = u[:2], u[2:4]
+        xd, xdd, xddd = _trajectory(t)
         K1, K2, Ks = 30.0, 30.0, 5.0
         z1 = q - xd
         xi = x[sl["xi"]]
@@ -90,7 +103,7 @@ def test_comparison_torque_is_section_4_formula(blocks):
     for _ in range(5):
         t, x, u, p = _random_point(b)
         y = _y(b, t, x, u, p)
-        q, qd = u[:2], u[2:]
+        q, qd = u[:2], u[2:4]
         z1 = q - np.array([0.14 * np.sin(0.5 * t), 0.14 * np.cos(0.5 * t)])
         alpha = -30.0 * z1 + np.array([0.07 * np.cos(0.5 * t), -0.07 * np.sin(0.5 * t)])
         z2 = qd - alpha
@@ -114,21 +127,25 @@ def test_comparison_without_boundary_layer_uses_sign():
 
 @pytest.mark.parametrize("kind", KINDS)
 def test_alpha_dot_is_the_exact_time_derivative(blocks, kind):
-    """alpha' == d alpha/dq qd + d alpha/dxi z1 + d alpha/dt, by AD of the output Function."""
+    """alpha' == d alpha/dq qd + d alpha/dxi z1 + d alpha/dx_d x_d' + d alpha/d(x_d') x_d'', by AD."""
     b = blocks[kind]
     t, x, u, p = _random_point(b)
-    ts, xs, qs, qds = ca.MX.sym("t"), ca.MX.sym("x", b.nx), ca.MX.sym("q", 2), ca.MX.sym("qd", 2)
-    us = ca.vertcat(qs, qds)
+    ts, xs, us = ca.MX.sym("t"), ca.MX.sym("x", b.nx), ca.MX.sym("u", b.nu)
+    qds, xds, xdds = us[2:4], us[6:8], us[8:10]
     ysym = b.output(ts, xs, us, p)
     sl = b.yslices()
     alpha = ysym[sl["alpha"]]
     xdot_c = b.deriv(ts, xs, us, p)
-    # alpha is a function of (q, xi, t) only: the measured velocity does not enter it, so its
+    # alpha is a function of (q, xi, x_d, x_d') only: the measured velocity does not enter it, so its
     # derivative needs no acceleration
-    assert ca.depends_on(alpha, qs) and not ca.depends_on(alpha, qds)
-    dalpha = ca.jtimes(alpha, ts, ca.DM.ones(1)) + ca.jtimes(alpha, xs, xdot_c) + ca.jtimes(alpha, qs, qds)
-    f = ca.Function("chk", [ts, xs, qs, qds], [dalpha, ysym[sl["alpha_dot"]]])
-    a, b_ = (np.asarray(v).ravel() for v in f(t, x, u[:2], u[2:]))
+    used = set(ca.jacobian(alpha, us).sparsity().get_triplet()[1])
+    assert {0, 1} <= used and not used & {2, 3}
+    # du/dt along the motion: q' = qd, x_d' and x_d'' as given, the third derivative of x_d in closed form
+    x_d3 = np.array([-0.0175 * np.cos(0.5 * t), 0.0175 * np.sin(0.5 * t)])
+    udot = ca.vertcat(qds, ca.DM.zeros(2), xds, xdds, ca.DM(x_d3), ca.DM.zeros(b.nu - 10))
+    dalpha = ca.jtimes(alpha, xs, xdot_c) + ca.jtimes(alpha, us, udot)
+    f = ca.Function("chk", [ts, xs, us], [dalpha, ysym[sl["alpha_dot"]]])
+    a, b_ = (np.asarray(v).ravel() for v in f(t, x, u))
     assert np.allclose(a, b_, rtol=1e-12, atol=1e-12)
 
 
@@ -137,13 +154,14 @@ def test_observer_equals_acceleration_based_form_20(blocks):
     b = blocks["proposed"]
     plant = plant_block(paper_arm())
     t, x, u, p = _random_point(b)
-    ts, xs, us = ca.MX.sym("t"), ca.MX.sym("x", b.nx), ca.MX.sym("u", 4)
+    ts, xs, us = ca.MX.sym("t"), ca.MX.sym("x", b.nx), ca.MX.sym("u", b.nu)
     sl = b.yslices()
     ysym = b.output(ts, xs, us, p)
     tau = ysym[sl["tau"]]
-    qdd = plant.deriv(ts, us, tau, plant.p0())[2:]
+    qdd = plant.deriv(ts, us[:4], ca.vertcat(tau, ca.DM(_force(t))), plant.p0())[2:]
     omega_hat = ysym[sl["omega_hat"]]
-    d_omega_hat = ca.jtimes(omega_hat, ts, ca.DM.ones(1)) + ca.jtimes(omega_hat, xs, b.deriv(ts, xs, us, p)) + ca.jtimes(omega_hat, us, ca.vertcat(us[2:], qdd))
+    udot = ca.vertcat(us[2:4], qdd, us[6:10], ca.DM.zeros(2))
+    d_omega_hat = ca.jtimes(omega_hat, xs, b.deriv(ts, xs, us, p)) + ca.jtimes(omega_hat, us, udot)
     fns = build_arm_functions(2)
     pa = paper_arm().parameter_vector()
     M = fns.mass_matrix(us[:2], pa)
@@ -159,7 +177,7 @@ def test_init_sets_omega_hat0_and_weights():
     b = controller_block(controller_config("proposed"))
     W0 = RNG.normal(size=(256, 2))
     p = b.params_with(W0=W0.ravel(order="F"), omega_hat0=[0.3, -0.2], xi0=[0.01, 0.02])
-    u = np.array([0.1, 0.2, 0.5, -0.4])
+    u = np.concatenate([[0.1, 0.2, 0.5, -0.4], *_trajectory(0.0)])
     x0 = np.asarray(b.init(p, u)).ravel()
     y = _y(b, 0.0, x0, u, p)
     assert np.allclose(y["omega_hat"], [0.3, -0.2], rtol=1e-14)
@@ -173,9 +191,9 @@ def test_model_based_is_eq_13(blocks):
     y = _y(b, t, x, u, p)
     arm = paper_arm()
     L1, L2 = arm.links
-    q, qd = u[:2], u[2:]
+    q, qd = u[:2], u[2:4]
     M, C, G, J = closed_form(q, qd, L1.mass, L2.mass, L1.length, L2.length, L1.com, L2.com, L1.inertia, L2.inertia, arm.gravity)
-    f = np.array([np.sin(t) + 1, 2 * np.cos(t) + 0.5])
+    f = _force(t)
     tau = -y["S1"] - 30 * y["z2"] + J.T @ f + C @ y["alpha"] + G + M @ y["alpha_dot"]
     assert np.allclose(y["tau"], tau, rtol=1e-12, atol=1e-12)
 
@@ -220,7 +238,7 @@ def test_exponential_euler_step_is_its_closed_form():
         assert np.allclose(xn[sl["xi"]], x[sl["xi"]] + h * y["z1"], rtol=1e-14, atol=1e-15)
         assert np.allclose(xn[sl["gamma_obs"]], x[sl["gamma_obs"]] + h * xdot[sl["gamma_obs"]], rtol=1e-13, atol=1e-12)
         W = x[sl["W"]].reshape(256, 2, order="F")
-        q, qd = u[:2], u[2:]
+        q, qd = u[:2], u[2:4]
         S = _rbf_numpy(np.concatenate([q, qd, y["alpha"], y["alpha_dot"]]), 10.0)
         a = np.exp(-0.1 * 0.2 * h)
         Wn = a * W - (1 - a) / 0.2 * np.outer(S, y["z2"])

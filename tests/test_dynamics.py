@@ -3,9 +3,9 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from robofmu.codegen.dynamics import build_arm_functions
 from robofmu.codegen.errors import ModelError
-from robofmu.codegen.robot import Arm, Link, arm_from_dict, paper_arm, uniform_chain
+from robofmu.robots.arm import Arm, Link, arm_from_dict, paper_arm, uniform_chain
+from robofmu.robots.dynamics import build_arm_functions
 
 from closed_form_2link import model as closed_form
 

@@ -7,10 +7,10 @@ import sys
 import numpy as np
 import pytest
 
-from robofmu.codegen.config import BuildConfig, config_from_dict
+from robofmu.robots.config import BuildConfig, config_from_dict
 from robofmu.codegen.errors import ModelError
-from robofmu.codegen.reference import (closed_loop, closed_loop_signals, read_results, simulate_cvodes,
-                                       simulate_rk4, summary_metrics, write_results)
+from robofmu.robots.reference import (closed_loop, closed_loop_signals, read_results, simulate_cvodes,
+                                      simulate_rk4, summary_metrics, write_results)
 
 
 @pytest.fixture(scope="module")

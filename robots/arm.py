@@ -1,4 +1,4 @@
-"""robofmu.codegen.robot: a planar serial manipulator as data (links, gravity), its presets and checks.
+"""robofmu.robots.arm: a planar serial manipulator as data (links, gravity), its presets and checks.
 
 A robot is a table: one `Link` per revolute joint, from the base outwards.  Joint i rotates link i
 about the end of link i-1; q_i is measured relative to link i-1 (q_1 from the horizontal x axis).
@@ -11,8 +11,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .errors import ModelError
-from .params import ParamLayout
+from ..codegen.errors import ModelError
 
 
 @dataclass(frozen=True)
@@ -144,13 +143,16 @@ def arm_from_dict(d: dict) -> Arm:
     return arm
 
 
-def arm_parameters(arm: Arm, prefix: str = "", what: str = "") -> ParamLayout:
-    """The arm's numbers as tunable parameters (FMU variables), in the order of `Arm.parameter_vector`."""
+def declare_arm(model, arm: Arm, what: str = "", tunable: bool = True):
+    """Declare the arm's numbers as parameters of `model` (m, l, lc, I, g); returns pa = [m, l, lc, I, g]."""
+    import casadi as ca
+
     ls = arm.links
-    lay = ParamLayout()
-    lay.add(prefix + "m", [k.mass for k in ls], "kg", f"{what}link masses m_i")
-    lay.add(prefix + "l", [k.length for k in ls], "m", f"{what}link lengths l_i")
-    lay.add(prefix + "lc", [k.com for k in ls], "m", f"{what}joint-to-centre-of-mass distances l_ci")
-    lay.add(prefix + "I", [k.inertia for k in ls], "kg.m2", f"{what}link inertias about their centres of mass I_i")
-    lay.add(prefix + "g", [arm.gravity], "m/s2", f"{what}gravity along -y")
-    return lay
+    m = model.parameter("m", [k.mass for k in ls], unit="kg", min=0.0, tunable=tunable, description=f"{what}link masses m_i")
+    l = model.parameter("l", [k.length for k in ls], unit="m", min=0.0, tunable=tunable, description=f"{what}link lengths l_i")
+    lc = model.parameter("lc", [k.com for k in ls], unit="m", min=0.0, tunable=tunable,
+                         description=f"{what}joint-to-centre-of-mass distances l_ci")
+    inertia = model.parameter("I", [k.inertia for k in ls], unit="kg.m2", min=0.0, tunable=tunable,
+                              description=f"{what}link inertias about their centres of mass I_i")
+    g = model.parameter("g", arm.gravity, unit="m/s2", min=0.0, tunable=tunable, description=f"{what}gravity along -y")
+    return ca.vertcat(m, l, lc, inertia, g)

@@ -1,4 +1,4 @@
-"""robofmu.codegen.dynamics: M(q), C(q, qdot), G(q), J(q) of a planar chain from one Lagrangian core.
+"""robofmu.robots.dynamics: M(q), C(q, qdot), G(q), J(q) of a planar chain from one Lagrangian core.
 
 Everything derives from the kinematics of the centres of mass: with absolute link angles
 theta_i = q_1 + ... + q_i, the centre of mass of link i sits at
@@ -12,7 +12,7 @@ so the kinetic energy is T = 1/2 qdot^T M(q) qdot with M = sum_i m_i Jv_i^T Jv_i
     G = dP/dq,   J = d p_ee / dq (end-effector position Jacobian, 2 x n).
 
 Christoffel form makes Mdot - 2C skew-symmetric (the paper's Property 1).  The arm's numbers are
-symbolic inputs `pa = [m, l, lc, I, g]` (see robot.arm_parameters), so every Function stays tunable.
+symbolic inputs `pa = [m, l, lc, I, g]` (see arm.declare_arm), so every Function stays tunable.
 """
 from __future__ import annotations
 
@@ -35,10 +35,12 @@ class ArmFunctions:
     kinetic: ca.Function  # (q, qd, pa) -> T
     forward_dynamics: ca.Function  # (q, qd, tau, f, pa) -> qdd  from M qdd + C qd + G = tau - J^T f
     mass_solve: ca.Function  # (q, b, pa) -> M(q)^-1 b
+    force_dim: int = 2  # size of the end-effector force f (planar: x, y)
+    kind: str = "planar"
 
     @property
     def n_params(self) -> int:
-        return 4 * self.n + 1
+        return int(self.mass_matrix.size1_in(1))
 
 
 def split_arm_params(pa, n: int):

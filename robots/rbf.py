@@ -1,4 +1,4 @@
-"""robofmu.codegen.rbf: the Gaussian RBF network of eq. (3) and the layout of its centres.
+"""robofmu.robots.rbf: the Gaussian RBF network of eq. (3) and the layout of its centres.
 
 S_j(Z) = exp(-||Z - mu_j||^2 / eta^2), j = 1..N.  The paper gives N = 256 and eta = 10 but no
 centres.  Default: a lattice with two levels {-1, +1} in each of the 8 dimensions of
@@ -13,7 +13,7 @@ import itertools
 import casadi as ca
 import numpy as np
 
-from .errors import ModelError
+from ..codegen.errors import ModelError
 
 LAYOUTS = ("lattice", "random", "explicit")
 

@@ -1,17 +1,18 @@
-"""robofmu.fmu.project: the paper's three FMUs (plant, proposed and comparison controller) in one call.
+"""robofmu.robots.project: the paper's FMUs (plant, proposed and comparison controller, trajectory and
+disturbance sources) in one call.
 
-    build_all(out_dir, config_path=None)  -> {"plant": BuildResult, "controller_proposed": ..., "controller_comparison": ...}
-        writes out_dir/plant.fmu, out_dir/controller_proposed.fmu, out_dir/controller_comparison.fmu and
-        out_dir/build.json (guid, sizes, timings per FMU and the build configuration itself).
+    build_all(out_dir, config_path=None)  -> {"plant": BuildResult, "controller_proposed": ..., ...}
+        writes out_dir/plant.fmu, controller_proposed.fmu, controller_comparison.fmu, trajectory.fmu,
+        disturbance.fmu and out_dir/build.json (guid, sizes, timings per FMU and the build configuration).
     verify_all(out_dir, config_path=None) -> [VerifyReport, ...]
         rebuilds the Blocks from the configuration recorded in build.json (or from config_path) and runs
         verify_fmu on each FMU.
 
-The configuration (the paper preset when config_path is None, else a TOML file in the codegen/config.py
+The configuration (the paper preset when config_path is None, else a TOML file in the robots/config.py
 format) is parsed and every value checked *before* anything is written, so a bad value raises
 ModelError naming `section.key` and no C is generated.
 
-The three builds run in worker processes (fork; each builds its Block from the configuration and
+The builds run in worker processes (fork; each builds its Block from the configuration and
 calls build_fmu), `jobs` of them at a time, each compiling with one gcc job.  CasADi's Python
 bindings release the GIL, so CasADi is never called from two threads of one process.
 """
@@ -28,19 +29,21 @@ import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
 
-from ..codegen.config import BuildConfig, config_from_dict, load_config
 from ..codegen.errors import ModelError, RobofmuError
-from .build import CC, CFLAGS, BuildResult, FmuBuildError, build_fmu
-from .verify import VerifyError, VerifyReport, format_report, verify_fmu
+from ..fmu.build import CC, CFLAGS, BuildResult, FmuBuildError, build_fmu
+from ..fmu.verify import VerifyError, VerifyReport, format_report, verify_fmu
+from .config import BuildConfig, config_from_dict, load_config
 
 BUILD_JSON = "build.json"
 FORMAT = "robofmu-build/1"
 
 # FMU file stem (= modelIdentifier) -> how its Block is made from a BuildConfig
-FMUS: dict[str, tuple[str, str | None]] = {
-    "plant": ("plant", None),
-    "controller_proposed": ("controller", "proposed"),
-    "controller_comparison": ("controller", "comparison"),
+FMUS: dict[str, str] = {
+    "plant": "plant",
+    "controller_proposed": "proposed",
+    "controller_comparison": "comparison",
+    "trajectory": "trajectory",
+    "disturbance": "disturbance",
 }
 
 
@@ -63,7 +66,7 @@ def read_config(config_path: str | None) -> tuple[dict, BuildConfig]:
     if config_path is None:
         return {}, load_config(None)
     cfg = load_config(config_path)  # raises ModelError for a missing file, bad TOML or any bad value
-    from ..codegen.config import tomllib
+    from .config import tomllib
 
     with open(config_path, "rb") as fh:
         raw = tomllib.load(fh)
@@ -79,8 +82,7 @@ def _json_check(raw, where: str) -> None:
 
 
 def make_block(cfg: BuildConfig, stem: str):
-    what, kind = FMUS[stem]
-    return cfg.plant_block(name=stem) if what == "plant" else cfg.controller_block(kind, name=stem)
+    return cfg.make_block(FMUS[stem], stem)
 
 
 def blocks_from_config(raw: dict, where: str = "config") -> dict:

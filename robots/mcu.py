@@ -30,10 +30,10 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from .block import Block
-from .cgen import dense_function
+from ..codegen.block import Block
+from ..codegen.cgen import dense_function
 from .config import BuildConfig, load_config
-from .errors import RobofmuError
+from ..codegen.errors import RobofmuError
 
 CONTROLLERS = ("proposed", "comparison")
 REALS = ("float", "double")

@@ -1,8 +1,10 @@
-"""robofmu.codegen.reference: the monolithic closed loop (plant + controller as one ODE) and its metrics.
+"""robofmu.robots.reference: the monolithic closed loop (trajectory -> controller <-> plant <- disturbance
+as one ODE) and its metrics.
 
 This is the yardstick for every later stage: CVODES (BDF, Newton, dense LU) at tight tolerances, or
-fixed-step RK4 on the very same right-hand side.  Signals and metrics are computed from the state
-trajectory with the Blocks' own output Functions.
+fixed-step RK4 on the very same right-hand side, built by robofmu.codegen.compose from the same
+Blocks the FMUs are made of.  Signals and metrics are computed from the state trajectory with the
+Blocks' own output Functions.
 """
 from __future__ import annotations
 
@@ -16,55 +18,86 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from .block import Block
-from .integrators import rk4_step
-from .errors import ModelError
+from ..codegen.block import Block
+from ..codegen.compose import Composite, compose
+from ..codegen.errors import ModelError
+from ..codegen.integrators import rk4_step
 
 JIT_OPTS = {"jit": True, "compiler": "shell", "jit_cleanup": True,
             "jit_options": {"compiler": "gcc", "flags": ["-O2"], "verbose": False}}
 
 
+def loop_connections(kind: str, trajectory: str = "trajectory", disturbance: str = "disturbance",
+                     plant: str = "plant", controller: str = "controller") -> list[tuple[str, str]]:
+    """The paper's wiring: trajectory -> controller <-> plant <- disturbance."""
+    conns = [(f"{trajectory}.xd", f"{controller}.xd"), (f"{trajectory}.xd_dot", f"{controller}.xd_dot"),
+             (f"{trajectory}.xd_ddot", f"{controller}.xd_ddot"), (f"{plant}.q", f"{controller}.q"),
+             (f"{plant}.qd", f"{controller}.qd"), (f"{controller}.tau", f"{plant}.tau"),
+             (f"{disturbance}.f", f"{plant}.f")]
+    if kind == "model-based":
+        conns.append((f"{disturbance}.f", f"{controller}.f"))
+    return conns
+
+
 @dataclass
 class ClosedLoop:
-    """Plant and controller wired as in the paper: u_ctrl = [q, qd] (plant state), u_plant = tau."""
+    """Plant, controller, trajectory and disturbance wired as in the paper, flattened into one ODE."""
 
     plant: Block
     controller: Block
-    rhs: ca.Function  # (t, X, P) -> Xdot, X = [x_plant, x_ctrl], P = [p_plant, p_ctrl]
-    p_plant: np.ndarray
-    p_ctrl: np.ndarray
+    trajectory: Block
+    disturbance: Block
+    comp: Composite
+    P: np.ndarray  # every instance's parameters, stacked (comp.p_slices)
 
     @property
     def n(self) -> int:
         return self.plant.options["n"]
 
     @property
-    def P(self) -> np.ndarray:
-        return np.concatenate([self.p_plant, self.p_ctrl])
+    def rhs(self) -> ca.Function:
+        return self.comp.rhs
+
+    @property
+    def p_plant(self) -> np.ndarray:
+        return self.P[self.comp.p_slices["plant"]]
+
+    @property
+    def p_ctrl(self) -> np.ndarray:
+        return self.P[self.comp.p_slices["controller"]]
 
     def x0(self) -> np.ndarray:
-        xp0 = np.asarray(self.plant.init(self.p_plant, self.plant.u0())).ravel()
-        xc0 = np.asarray(self.controller.init(self.p_ctrl, xp0[: 2 * self.n])).ravel()
-        return np.concatenate([xp0, xc0])
+        return self.comp.x0(self.P)
 
 
-def closed_loop(plant: Block, controller: Block, p_plant=None, p_ctrl=None) -> ClosedLoop:
+def closed_loop(plant: Block, controller: Block, p_plant=None, p_ctrl=None, trajectory: Block | None = None,
+                disturbance: Block | None = None, p_trajectory=None, p_disturbance=None) -> ClosedLoop:
+    """The paper's loop from its Blocks; sources default to the paper's trajectory and disturbance."""
+    from .signals import disturbance_model, trajectory_model
+
     n = plant.options["n"]
     if controller.options["n"] != n:
         raise ModelError("controller.n", controller.options["n"], f"plant has {n} joints")
-    t = ca.MX.sym("t")
-    X = ca.MX.sym("X", plant.nx + controller.nx)
-    pp = ca.MX.sym("pp", plant.np)
-    pc = ca.MX.sym("pc", controller.np)
-    xp, xc = X[: plant.nx], X[plant.nx :]
-    tau = controller.output(t, xc, xp[: 2 * n], pc)[:n]
-    xdot = ca.vertcat(plant.deriv(t, xp, tau, pp), controller.deriv(t, xc, xp[: 2 * n], pc))
-    P = ca.MX.sym("P", plant.np + controller.np)
-    f = ca.Function("cl_rhs0", [t, X, pp, pc], [xdot])
-    rhs = ca.Function("cl_rhs", [t, X, P], [f(t, X, P[: plant.np], P[plant.np :])], ["t", "X", "P"], ["Xdot"])
-    p_plant = plant.p0() if p_plant is None else np.asarray(p_plant, dtype=float)
-    p_ctrl = controller.p0() if p_ctrl is None else np.asarray(p_ctrl, dtype=float)
-    return ClosedLoop(plant, controller, rhs, p_plant, p_ctrl)
+    nf = plant.nu - n
+    trajectory = trajectory or trajectory_model(channels=n).compile()
+    disturbance = disturbance or disturbance_model(channels=nf).compile()
+    blocks = {"trajectory": trajectory, "disturbance": disturbance, "plant": plant, "controller": controller}
+    comp = compose(blocks, loop_connections(controller.options["kind"]), where="closed loop")
+    P = comp.p0()
+    for name, p in (("plant", p_plant), ("controller", p_ctrl), ("trajectory", p_trajectory),
+                    ("disturbance", p_disturbance)):
+        if p is not None:
+            P[comp.p_slices[name]] = np.asarray(p, dtype=float)
+    return ClosedLoop(plant, controller, trajectory, disturbance, comp, P)
+
+
+def paper_loop(cfg, kind: str, starts: dict | None = None) -> ClosedLoop:
+    """closed_loop for a BuildConfig and a controller kind; starts = {"plant": {...}, "controller": {...}, ...}."""
+    blocks = {"plant": cfg.make_block("plant"), "controller": cfg.make_block(kind, "controller"),
+              "trajectory": cfg.make_block("trajectory"), "disturbance": cfg.make_block("disturbance")}
+    ps = {k: (blocks[k].params_with(**v) if v else None) for k, v in (starts or {}).items()}
+    return closed_loop(blocks["plant"], blocks["controller"], ps.get("plant"), ps.get("controller"),
+                       blocks["trajectory"], blocks["disturbance"], ps.get("trajectory"), ps.get("disturbance"))
 
 
 @dataclass
@@ -151,25 +184,25 @@ def _eval_map(f: ca.Function, *cols):
 
 
 def closed_loop_signals(cl: ClosedLoop, traj: Trajectory) -> dict[str, np.ndarray]:
-    """Named (K, n) arrays: q, qd, xd, z1, tau, omega, omega_hat, W_norm, eps (where they exist)."""
-    n = cl.n
-    pl, co = cl.plant, cl.controller
-    Xp, Xc = traj.X[:, : pl.nx], traj.X[:, pl.nx :]
-    T = traj.t[:, None]
-    yc = _eval_map(co.output.expand() if _expandable(co.output) else co.output, T, Xc, Xp[:, : 2 * n], cl.p_ctrl)
-    tau = yc[:, :n]
-    yp = _eval_map(pl.output, T, Xp, tau, cl.p_plant)
+    """Named (K, n) arrays: q, qd, xd, xd_dot, z1, z2, tau, alpha, alpha_dot, S1, nn, W_norm,
+    omega_hat, tau_f, tau_bias, omega, eps (where they exist)."""
+    cols = cl.comp.signals(traj.t, traj.X, cl.P)
     sig: dict[str, np.ndarray] = {"time": traj.t}
-    ysl, psl = co.yslices(), pl.yslices()
-    sig["q"], sig["qd"] = Xp[:, :n], Xp[:, n : 2 * n]
-    for key in ("xd", "xd_dot", "z1", "z2", "tau", "alpha", "alpha_dot", "S1", "nn", "W_norm", "omega_hat"):
-        if key in ysl:
-            sig[key] = yc[:, ysl[key]]
-    tau_f, tau_bias = yp[:, psl["tau_f"]], yp[:, psl["tau_bias"]]
-    sig["tau_f"] = tau_f
+
+    def group(inst, var):
+        keys = [c for c in cols if c == f"{inst}.{var}" or c.startswith(f"{inst}.{var}[")]
+        return np.column_stack([cols[k] for k in keys]) if keys else None
+
+    for key, inst in (("q", "plant"), ("qd", "plant"), ("tau_f", "plant"), ("tau_bias", "plant"),
+                      ("xd", "trajectory"), ("xd_dot", "trajectory")):
+        sig[key] = group(inst, key)
+    for key in ("z1", "z2", "tau", "alpha", "alpha_dot", "S1", "nn", "W_norm", "omega_hat"):
+        v = group("controller", key)
+        if v is not None:
+            sig[key] = v
     if "nn" in sig:
         # eq. (19) made exact: M x2' = tau - W^T S + omega  =>  omega = W^T S - J^T f - (C qd + G)
-        sig["omega"] = sig["nn"] - tau_f - tau_bias
+        sig["omega"] = sig["nn"] - sig["tau_f"] - sig["tau_bias"]
         sig["eps"] = approximation_error(cl, sig)
     return sig
 
@@ -189,7 +222,7 @@ def approximation_error(cl: ClosedLoop, sig: dict) -> np.ndarray:
     """
     fns = cl.plant.arm_functions
     n = cl.n
-    pa = cl.p_plant[: 4 * n + 1]
+    pa = cl.p_plant[: fns.n_params]
     q, qd, a, ad = sig["q"], sig["qd"], sig["alpha"], sig["alpha_dot"]
     qs, qds, als, ads = (ca.SX.sym(s, n) for s in ("q", "qd", "a", "ad"))
     target = fns.coriolis(qs, qds, pa) @ als + fns.gravity(qs, pa)
