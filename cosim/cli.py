@@ -1,4 +1,10 @@
-"""robofmu.cosim.cli: the one `robofmu` command; each subcommand is a thin call into the stages."""
+"""robofmu.cosim.cli: the one `robofmu` command; each subcommand is a thin call into the stages.
+
+Exit codes (every command): 0 success; 1 the run stopped early (partial results written and marked
+incomplete) or a verification failed; 2 bad input (a file, key or value; nothing long was started);
+3 internal error (a bug: the message says where the details are); 130 interrupted by Ctrl-C (what was
+finished is kept and marked).
+"""
 from __future__ import annotations
 
 import argparse
@@ -6,18 +12,77 @@ import os
 import sys
 import time
 
-from ..codegen.errors import RobofmuError
-
+EXIT_OK, EXIT_INCOMPLETE, EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 CONTROLLERS = ("proposed", "comparison", "model-based")
+
+
+class _Out:
+    """--quiet: errors only; default: results and short progress; --verbose: details."""
+
+    level = 1
+
+    @classmethod
+    def info(cls, *a, **kw):
+        if cls.level >= 1:
+            print(*a, **kw)
+
+    @classmethod
+    def detail(cls, *a, **kw):
+        if cls.level >= 2:
+            print(*a, **kw)
+
+    @classmethod
+    def log(cls, s):
+        if cls.level >= 1:
+            print(s, file=sys.stderr)
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("robofmu")
+    except Exception:  # pragma: no cover
+        return "unknown"
+
+
+def _parse_sets(items) -> dict:
+    """--set instance.name=value (value: a number, true/false, or a list [1, 2]) -> {inst: {name: value}}."""
+    import json
+
+    from .scenario import ScenarioError
+
+    out: dict = {}
+    for it in items or []:
+        key, sep, val = it.partition("=")
+        if not sep or "." not in key:
+            raise ScenarioError("--set", it, it, "must be INSTANCE.NAME=VALUE, e.g. proposed.K2=[20,20]")
+        inst, name = key.split(".", 1)
+        try:
+            v = json.loads(val)
+        except ValueError:
+            raise ScenarioError("--set", key, val, "the value must be a number, true/false or a list like [1, 2]") from None
+        out.setdefault(inst, {})[name] = v
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# commands
 
 
 def _cmd_reference(args) -> int:
     from ..robots.config import load_config
-    from ..robots.reference import (closed_loop_signals, paper_loop, simulate_cvodes, simulate_rk4, summary_metrics,
-                                    write_results)
+    from ..robots.reference import (closed_loop_signals, metric_windows, paper_loop, simulate_cvodes, simulate_rk4,
+                                    summary_metrics, write_results)
     from ..robots.report import paper_figures
+    from .results import check_out_dir
 
+    if args.rk4 is not None and not (args.rk4 > 0 and args.rk4 < float("inf")):
+        from ..codegen.errors import ModelError
+
+        raise ModelError("--rk4", args.rk4, "the RK4 step must be a finite number of seconds > 0")
     cfg = load_config(args.config)
+    check_out_dir(args.out)
     kinds = args.controller or ["proposed", "comparison"]
     runs, summaries = {}, {}
     for kind in kinds:
@@ -29,20 +94,20 @@ def _cmd_reference(args) -> int:
             traj = simulate_rk4(cl, args.rk4, args.t_end, args.dt_out)
         wall = time.perf_counter() - t0
         sig = closed_loop_signals(cl, traj)
-        summ = summary_metrics(sig)
+        summ = summary_metrics(sig, windows=metric_windows(0.0, args.t_end))
         summ.update({"controller": kind, "method": traj.method, "wall_seconds": wall, "stats": traj.stats,
                      "complete": traj.complete, "message": traj.message})
         out = args.out if len(kinds) == 1 else os.path.join(args.out, kind)
         write_results(out, sig, summ)
         runs[kind], summaries[kind] = sig, summ
-        print(f"{kind:12s} {traj.method:32s} {wall:7.1f} s  max|z1| [30,40] s = {_fmt(summ['max_abs_z1_30_40'])}"
-              f"  peak|tau| [0,0.1] s = {_fmt(summ['peak_abs_tau_0_0.1'])}")
+        _Out.info(f"{kind:12s} {traj.method:32s} {wall:7.1f} s  max|z1| {_win(summ['windows']['steady_state'])} = "
+                  f"{_fmt(summ['max_abs_z1_ss'])}  peak|tau| {_win(summ['windows']['peak'])} = {_fmt(summ['peak_abs_tau'])}")
         if not traj.complete:
-            print(f"{kind}: {traj.message}", file=sys.stderr)
+            print(f"robofmu reference: {kind}: {traj.message}", file=sys.stderr)
     if not args.no_plots:
         paths = paper_figures(runs, args.out)
-        print(f"figures: {len(paths)} PNG in {args.out}")
-    return 0 if all(s["complete"] for s in summaries.values()) else 1
+        _Out.info(f"figures: {len(paths)} PNG in {args.out}")
+    return EXIT_OK if all(s["complete"] for s in summaries.values()) else EXIT_INCOMPLETE
 
 
 def _fmt(v):
@@ -51,126 +116,237 @@ def _fmt(v):
     return "[" + ", ".join(f"{x:.3g}" for x in v) + "]"
 
 
-def _cmd_build(args) -> int:
-    from ..fmu.project import build_all
+def _win(w):
+    return f"[{w[0]:g}, {w[1]:g}] s"
 
-    results = build_all(args.out, config_path=args.config, step_size=args.step)
-    for name, r in results.items():
-        print(f"{name:24s} {r.path}  guid {r.guid}  C {r.c_bytes / 1024:.0f} kB  compile {r.compile_seconds:.1f} s")
-    return 0
+
+def _cmd_build(args) -> int:
+    from ..robots.project import build_all, format_build
+    from .results import check_out_dir
+
+    check_out_dir(args.out)
+    t0 = time.perf_counter()
+    kw = {"fmi_version": args.fmi} if args.fmi != 2 else {}
+    results = build_all(args.out, config_path=args.config, step_size=args.step, **kw)
+    _Out.info(format_build(results, time.perf_counter() - t0))
+    _Out.info(f"wrote {', '.join(os.path.basename(r.path) for r in results.values())} and build.json in "
+              f"{os.path.abspath(args.out)}")
+    return EXIT_OK
 
 
 def _cmd_verify(args) -> int:
-    from ..fmu.project import verify_all
     from ..fmu.verify import format_report
+    from ..robots.project import verify_all
 
     reports = verify_all(args.dir)
-    print(format_report(reports))
-    return 0 if all(r.ok for r in reports) else 1
+    _Out.info(format_report(reports))
+    ok = all(r.ok for r in reports)
+    _Out.info(f"{sum(r.ok for r in reports)}/{len(reports)} FMUs pass" + ("" if ok else " -- VERIFICATION FAILED"))
+    return EXIT_OK if ok else EXIT_INCOMPLETE
+
+
+def _cmd_export(args) -> int:
+    from .export import export_model
+
+    report = export_model(args.model, args.out, fmi=args.fmi, log=_Out.log, step=args.step)
+    _Out.info(report)
+    return EXIT_OK if "FAIL" not in report else EXIT_INCOMPLETE
 
 
 def _cmd_run(args) -> int:
-    from .figures import paper_figures
-    from .scenario import run_scenario, signals_for_figures
+    from .scenario import parse_scenario, run
 
-    result = run_scenario(args.scenario, args.out, progress=not args.quiet)
-    if not args.no_plots and "paper" in result.scenario.plots:
-        paths = paper_figures(signals_for_figures(result), args.out)
-        print(f"figures: {len(paths)} PNG in {args.out}")
-    return 0 if result.complete else 1
+    sc = parse_scenario(args.scenario)
+    sets = _parse_sets(args.set)
+    from .scenario import ScenarioError
+
+    for inst, vals in sets.items():
+        if inst not in sc.instances:
+            raise ScenarioError("--set", f"{inst}.*", vals, f"no instance {inst!r} (instances: {list(sc.instances)})")
+        sc.instances[inst].start.update(vals)
+    overrides = {k: v for k, v in (("stop_time", args.stop_time), ("step", args.step)) if v is not None}
+    formats = ("parquet", "csv") if args.csv else ("parquet",)
+    result = run(sc, args.out, progress=_Out.level >= 1 and not args.no_progress, overrides=overrides,
+                 quiet=_Out.level < 1, formats=formats, plots=not args.no_plots)
+    if result.summary.get("figures"):
+        _Out.info(f"figures: {len(result.summary['figures'])} PNG in {args.out}")
+    _Out.info(f"results: {os.path.join(args.out, 'results.parquet')}" + (" and results.csv" if args.csv else ""))
+    if result.result.interrupted:
+        return EXIT_INTERRUPTED
+    return EXIT_OK if result.complete else EXIT_INCOMPLETE
 
 
 def _cmd_export_ssp(args) -> int:
     from .ssp import export_ssp
 
-    path = export_ssp(args.scenario, args.out, quiet=False)
-    print(f"wrote {path}")
-    return 0
+    path = export_ssp(args.scenario, args.out, quiet=_Out.level < 1)
+    _Out.info(f"wrote {path}")
+    return EXIT_OK
 
 
 def _cmd_sweep(args) -> int:
     from .sweep import run_sweep
 
-    rows = run_sweep(args.sweep, args.out, workers=args.workers, scheduler=args.scheduler, progress=not args.quiet)
+    rows = run_sweep(args.sweep, args.out, workers=args.workers, scheduler=args.scheduler, progress=_Out.level >= 1)
     counts = {}
     for r in rows:
         counts[r["status"]] = counts.get(r["status"], 0) + 1
-    print(f"sweep: {len(rows)} runs in {os.path.join(args.out, 'sweep.csv')}: "
-          + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())))
-    return 0
+    _Out.info(f"sweep: {len(rows)} runs in {os.path.join(args.out, 'sweep.csv')}: "
+              + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())))
+    return EXIT_OK if all(r["status"] in ("ok", "diverged") for r in rows) else EXIT_INCOMPLETE
 
 
 def _cmd_mcu(args) -> int:
-    from ..codegen.mcu import cli_mcu
+    from ..robots.mcu import cli_mcu
 
     return cli_mcu(args.controller, args.real, args.target, args.out, config=args.config, dt=args.dt,
                    discretization=args.discretization)
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="robofmu", description="Robot models and controllers -> C -> FMI 2.0 CS FMUs -> co-simulation")
-    sub = ap.add_subparsers(dest="cmd", required=True)
+# ---------------------------------------------------------------------------------------------
+# parser
 
-    r = sub.add_parser("reference", help="monolithic closed-loop reference simulation (CVODES or RK4) with the paper's figures")
+
+EPILOG = ("exit codes: 0 ok, 1 run incomplete (partial results written and marked) or verification failed, "
+          "2 bad input, 3 internal error, 130 interrupted.  Documentation: docs/ (README lists every page).")
+
+
+def _parser() -> argparse.ArgumentParser:
+    fmt = argparse.ArgumentDefaultsHelpFormatter
+    ap = argparse.ArgumentParser(prog="robofmu", formatter_class=fmt, epilog=EPILOG,
+                                 description="Models declared once as CasADi expressions -> verified C -> FMI 2.0/3.0 "
+                                             "FMUs -> co-simulation of FMU graphs, results and reports")
+    ap.add_argument("--version", action="version", version=f"robofmu {_version()}")
+    g = ap.add_mutually_exclusive_group()
+    g.add_argument("-q", "--quiet", action="store_true", help="print errors only")
+    g.add_argument("-v", "--verbose", action="store_true", help="print more detail")
+    sub = ap.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
+
+    r = sub.add_parser("reference", formatter_class=fmt, epilog=EPILOG,
+                       help="monolithic closed-loop reference (CVODES or RK4) of the paper's loop, with its figures",
+                       description="The paper's loop (trajectory -> controller <-> plant <- disturbance) as one ODE, "
+                                   "integrated by CVODES (or fixed-step RK4): results.csv, summary.json, Figures 3-10. "
+                                   "Example: robofmu reference --controller proposed --out out/ref")
     r.add_argument("--controller", action="append", choices=CONTROLLERS,
                    help="repeat for several (default: proposed and comparison); one: files in OUT, several: OUT/<controller>/")
-    r.add_argument("--config", help="build configuration TOML (default: the paper preset)")
-    r.add_argument("--out", required=True)
-    r.add_argument("--t-end", type=float, default=40.0)
-    r.add_argument("--dt-out", type=float, default=1e-3)
-    r.add_argument("--rtol", type=float, default=1e-10)
-    r.add_argument("--atol", type=float, default=1e-12)
-    r.add_argument("--rk4", type=float, metavar="H", help="fixed-step RK4 with step H instead of CVODES")
-    r.add_argument("--no-plots", action="store_true")
+    r.add_argument("--config", help="build configuration TOML (robots/config.py keys; default: the paper preset)")
+    r.add_argument("--out", required=True, help="output folder")
+    r.add_argument("--t-end", type=float, default=40.0, help="horizon [s]")
+    r.add_argument("--dt-out", type=float, default=1e-3, help="output interval [s]")
+    r.add_argument("--rtol", type=float, default=1e-10, help="CVODES relative tolerance")
+    r.add_argument("--atol", type=float, default=1e-12, help="CVODES absolute tolerance")
+    r.add_argument("--rk4", type=float, metavar="H", help="fixed-step RK4 with step H [s] instead of CVODES")
+    r.add_argument("--no-plots", action="store_true", help="skip the figures")
     r.set_defaults(func=_cmd_reference)
 
-    b = sub.add_parser("build", help="build plant.fmu, controller_proposed.fmu, controller_comparison.fmu")
-    b.add_argument("--out", required=True)
+    b = sub.add_parser("build", formatter_class=fmt, epilog=EPILOG,
+                       help="build the paper's FMUs (plant, controllers, trajectory, disturbance)",
+                       description="Build plant.fmu, controller_proposed.fmu, controller_comparison.fmu, trajectory.fmu "
+                                   "and disturbance.fmu from a build configuration, plus build.json. "
+                                   "Example: robofmu build --out out/fmus")
+    b.add_argument("--out", required=True, help="output folder")
     b.add_argument("--config", help="build configuration TOML (default: the paper preset)")
-    b.add_argument("--step", type=float, default=1e-3, help="DefaultExperiment step size [s]")
+    b.add_argument("--step", type=float, default=None, help="DefaultExperiment step size [s] (default: computed "
+                                                            "from the loop's stability limit)")
+    b.add_argument("--fmi", type=int, choices=(2, 3), default=2, help="FMI version")
     b.set_defaults(func=_cmd_build)
 
-    v = sub.add_parser("verify", help="compare every FMU in DIR with the symbolic model; non-zero exit on any failure")
-    v.add_argument("dir")
+    v = sub.add_parser("verify", formatter_class=fmt, epilog=EPILOG,
+                       help="compare every FMU in DIR with the symbolic model; exit 1 on any mismatch",
+                       description="Verify every .fmu in DIR (built by robofmu build) against the CasADi Functions it "
+                                   "was generated from, including its own default values. Example: robofmu verify out/fmus")
+    v.add_argument("dir", help="folder with build.json and the FMUs")
     v.set_defaults(func=_cmd_verify)
 
-    ru = sub.add_parser("run", help="co-simulate a scenario file with fmpy, write results, summary and figures")
-    ru.add_argument("scenario")
-    ru.add_argument("--out", required=True)
-    ru.add_argument("--no-plots", action="store_true")
-    ru.add_argument("--quiet", action="store_true")
+    e = sub.add_parser("export", formatter_class=fmt, epilog=EPILOG,
+                       help="build the FMU of a model file (MODEL.py[:NAME]) and verify it",
+                       description="Export a Modelica-style model declaration (robofmu.codegen.model.Model) as an FMU: "
+                                   "DIR/NAME.fmu, verified against the declaration. "
+                                   "Example: robofmu export examples/dc_motor.py --out out/dc")
+    e.add_argument("model", help="MODEL.py[:NAME]: a Model, or a function returning one, in a Python file")
+    e.add_argument("--out", required=True, help="output folder")
+    e.add_argument("--fmi", type=int, choices=(2, 3), default=2, help="FMI version")
+    e.add_argument("--step", type=float, default=None, help="DefaultExperiment step size [s] (default: 1e-3)")
+    e.set_defaults(func=_cmd_export)
+
+    ru = sub.add_parser("run", formatter_class=fmt, epilog=EPILOG,
+                        help="co-simulate a scenario (TOML or SSP): results, summary and figures",
+                        description="Co-simulate an FMU graph: scenarios/*.toml or an SSP 1.0 archive. Writes "
+                                    "results.parquet (and results.csv with --csv), summary.json and figures. "
+                                    "Examples: robofmu run scenarios/paper.toml --out out/paper; "
+                                    "robofmu run scenarios/paper.toml --out out/p --stop-time 5 --set proposed.K2=[20,20]")
+    ru.add_argument("scenario", help="scenario file (.toml) or SSP archive (.ssp)")
+    ru.add_argument("--out", required=True, help="output folder")
+    ru.add_argument("--set", action="append", metavar="INSTANCE.NAME=VALUE",
+                    help="start value of a parameter or input (repeatable), e.g. proposed.K2=[20,20]")
+    ru.add_argument("--stop-time", type=float, help="override the scenario's stop_time [s]")
+    ru.add_argument("--step", type=float, help="override the scenario's communication step [s]")
+    ru.add_argument("--csv", action="store_true", help="also write results.csv")
+    ru.add_argument("--no-plots", action="store_true", help="skip the figures")
+    ru.add_argument("--no-progress", action="store_true", help="no progress bar")
     ru.set_defaults(func=_cmd_run)
 
-    e = sub.add_parser("export-ssp", help="write a scenario as an SSP 1.0 archive (SystemStructure.ssd + FMUs)")
-    e.add_argument("scenario")
-    e.add_argument("--out", required=True, help="FILE.ssp")
-    e.set_defaults(func=_cmd_export_ssp)
+    x = sub.add_parser("export-ssp", formatter_class=fmt, epilog=EPILOG,
+                       help="write a scenario as an SSP 1.0 archive for other FMI tools",
+                       description="The scenario's FMUs, connections, start values and experiment as an SSP 1.0 archive "
+                                   "(SystemStructure.ssd validated against the schema). "
+                                   "Example: robofmu export-ssp scenarios/paper.toml --out out/paper.ssp")
+    x.add_argument("scenario", help="scenario file (.toml)")
+    x.add_argument("--out", required=True, help="FILE.ssp")
+    x.set_defaults(func=_cmd_export_ssp)
 
-    sw = sub.add_parser("sweep", help="many co-simulations of a scenario in parallel (Dask: local, or --scheduler)")
+    sw = sub.add_parser("sweep", formatter_class=fmt, epilog=EPILOG,
+                        help="many co-simulations of a scenario in parallel on Dask (local, or --scheduler)",
+                        description="Grid, list and Monte Carlo sweeps of a scenario (scenarios/sweeps/*.toml): "
+                                    "DIR/sweep.csv and plots; a rerun resumes. "
+                                    "Example: robofmu sweep scenarios/sweeps/gains_grid.toml --out out/gains")
     sw.add_argument("sweep", help="sweep file (TOML)")
-    sw.add_argument("--out", required=True)
+    sw.add_argument("--out", required=True, help="output folder")
     sw.add_argument("--workers", type=int, help="local worker processes (default: all cores)")
     sw.add_argument("--scheduler", help="tcp://HOST:PORT of a running Dask scheduler")
-    sw.add_argument("--quiet", action="store_true")
     sw.set_defaults(func=_cmd_sweep)
 
-    mc = sub.add_parser("mcu", help="standalone microcontroller C library of a controller, cross-compiled and checked")
+    mc = sub.add_parser("mcu", formatter_class=fmt, epilog=EPILOG,
+                        help="standalone microcontroller C library of a controller, cross-compiled and checked",
+                        description="Static-memory C library of the proposed or comparison controller for Cortex-M "
+                                    "(float or double), checked with arm-none-eabi-gcc. "
+                                    "Example: robofmu mcu --controller proposed --out out/mcu")
     mc.add_argument("--controller", required=True, choices=("proposed", "comparison"))
-    mc.add_argument("--real", default="float", choices=("float", "double"))
+    mc.add_argument("--real", default="float", choices=("float", "double"), help="floating-point type")
     mc.add_argument("--target", default="cortex-m4f", choices=("cortex-m4f", "cortex-m3"))
-    mc.add_argument("--out", required=True)
+    mc.add_argument("--out", required=True, help="output folder")
     mc.add_argument("--config", help="build configuration TOML (default: the paper preset)")
     mc.add_argument("--dt", type=float, default=1e-3, help="sample period [s]")
     mc.add_argument("--discretization", choices=("exponential-euler", "rk4"),
                     help="controller state update (default: the config's, else exponential-euler)")
     mc.set_defaults(func=_cmd_mcu)
+    return ap
 
+
+def main(argv=None) -> int:
+    from ..codegen.errors import RobofmuError
+
+    ap = _parser()
     args = ap.parse_args(argv)
+    _Out.level = 0 if args.quiet else (2 if args.verbose else 1)
     try:
         return args.func(args)
+    except KeyboardInterrupt:
+        print(f"robofmu {args.cmd}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
     except RobofmuError as e:
         print(f"robofmu {args.cmd}: error: {e}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
+    except Exception as e:  # a bug of ours: keep the details, say where they are
+        import tempfile
+        import traceback
+
+        fd, path = tempfile.mkstemp(prefix="robofmu-crash-", suffix=".txt")
+        with os.fdopen(fd, "w") as fh:
+            traceback.print_exc(file=fh)
+        print(f"robofmu {args.cmd}: internal error: {type(e).__name__}: {e}\n"
+              f"(a bug in robofmu; the traceback is in {path} -- please report it)", file=sys.stderr)
+        return EXIT_INTERNAL
 
 
 if __name__ == "__main__":

@@ -24,7 +24,7 @@ ORDERING_CODES = {"gauss-seidel": 0, "jacobi": 1, "gauss-seidel-pc": 2}
 class Link(ctypes.Structure):
     _fields_ = [("get", ctypes.c_void_p), ("src", ctypes.c_void_p), ("set", ctypes.c_void_p), ("dst", ctypes.c_void_p),
                 ("svr", ctypes.c_void_p), ("dvr", ctypes.c_void_p), ("n", ctypes.c_size_t), ("buf", ctypes.c_void_p),
-                ("save", ctypes.c_void_p)]
+                ("save", ctypes.c_void_p), ("kind", ctypes.c_int)]
 
 
 class Stepper(ctypes.Structure):
@@ -34,7 +34,7 @@ class Stepper(ctypes.Structure):
 
 class Rec(ctypes.Structure):
     _fields_ = [("get", ctypes.c_void_p), ("comp", ctypes.c_void_p), ("vr", ctypes.c_void_p), ("n", ctypes.c_size_t),
-                ("col", ctypes.c_size_t), ("buf", ctypes.c_void_p)]
+                ("col", ctypes.c_size_t), ("buf", ctypes.c_void_p), ("kind", ctypes.c_int)]
 
 
 class Outcome(ctypes.Structure):

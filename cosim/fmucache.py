@@ -1,9 +1,12 @@
-"""robofmu.cosim.fmucache: build plant/controller FMUs from a build-config table, cached by content hash.
+"""robofmu.cosim.fmucache: FMUs of built-in models and model files, built once and cached by content.
 
-Cache key = sha256 over (the canonical JSON of the build-config table, the role, the robofmu
-sources that shape an FMU: codegen/*.py, fmu/{build,spec,glue,cgen}.py, fmu/c/*).  Location:
-$ROBOFMU_CACHE or ~/.cache/robofmu/fmus, then <key>/<role>.fmu.  A build writes to a temporary
-name and renames (fmu/build.py), so concurrent runs never see half an FMU.
+Cache key = sha256 over (what the FMU is made from: the built-in kind and the canonical JSON of its
+build table, or a model file's bytes and the model name; the FMI version; the robofmu sources that
+shape an FMU: codegen/*.py, robots/*.py, fmu/*.py, fmu/c/*).  Location: $ROBOFMU_CACHE or
+~/.cache/robofmu/fmus, then <key>/<stem>.fmu with <stem>.build.json beside it recording what it was
+built from and the sha256 of the .fmu.  An entry whose .fmu does not match its recorded hash (a
+truncated or edited file) is rebuilt.  A build writes to a temporary name and renames
+(fmu/build.py), so concurrent runs never see half an FMU.
 """
 from __future__ import annotations
 
@@ -13,7 +16,6 @@ import json
 import os
 
 _HERE = os.path.dirname(os.path.abspath(__file__))
-_ROOT = os.path.dirname(_HERE)
 _SOURCE_HASH: str | None = None
 
 
@@ -29,50 +31,137 @@ def _source_hash() -> str:
     if _SOURCE_HASH is None:
         import robofmu.codegen as cg
         import robofmu.fmu as fm
+        import robofmu.robots as rb
 
-        cgd, fmd = os.path.dirname(cg.__file__), os.path.dirname(fm.__file__)
-        files = sorted(glob.glob(os.path.join(cgd, "*.py")))
-        files += [os.path.join(fmd, f) for f in ("build.py", "spec.py", "glue.py")]
+        files = []
+        for pkg in (cg, rb, fm):
+            d = os.path.dirname(pkg.__file__)
+            files += sorted(glob.glob(os.path.join(d, "*.py")))
+        fmd = os.path.dirname(fm.__file__)
         files += sorted(glob.glob(os.path.join(fmd, "c", "*.[ch]")))
         h = hashlib.sha256()
         for f in files:
-            if os.path.isfile(f):
-                h.update(os.path.basename(f).encode() + b"\0")
-                with open(f, "rb") as fh:
-                    h.update(fh.read())
+            h.update(os.path.basename(f).encode() + b"\0")
+            with open(f, "rb") as fh:
+                h.update(fh.read())
         _SOURCE_HASH = h.hexdigest()
     return _SOURCE_HASH
 
 
-def _canon(obj):
+def _canon(obj) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=float)
 
 
-def cache_key(build: dict, role: str) -> str:
+def file_sha256(path: str) -> str:
     h = hashlib.sha256()
-    h.update(_canon(build).encode())
-    h.update(b"\0" + role.encode() + b"\0" + _source_hash().encode())
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _key(what: dict) -> str:
+    h = hashlib.sha256(_canon(what).encode())
+    h.update(b"\0" + _source_hash().encode())
     return h.hexdigest()[:20]
 
 
-def fmu_for(build: dict, role: str, cache_dir: str | None = None, log=None) -> str:
-    """Path of the cached FMU for `role` ("plant" or a controller kind), building it if missing."""
-    from robofmu.codegen.config import config_from_dict
+def builtin_stem(kind: str) -> str:
+    """File stem and modelIdentifier of a built-in model's FMU."""
+    from robofmu.robots.controllers import KINDS
+
+    return ("controller_" + kind.replace("-", "_")) if kind in KINDS else kind
+
+
+def cached_entry(cache_dir: str | None, what: dict, stem: str) -> tuple[str, str, bool]:
+    """(fmu path, record path, valid): valid when the .fmu exists and matches its recorded hash."""
+    cache_dir = os.path.abspath(cache_dir) if cache_dir else default_cache_dir()
+    d = os.path.join(cache_dir, _key(what))
+    path, rec = os.path.join(d, stem + ".fmu"), os.path.join(d, stem + ".build.json")
+    if not (os.path.isfile(path) and os.path.isfile(rec)):
+        return path, rec, False
+    try:
+        with open(rec, encoding="utf-8") as fh:
+            sha = json.load(fh).get("sha256")
+    except (OSError, ValueError):
+        return path, rec, False
+    return path, rec, sha == file_sha256(path)
+
+
+def _record(rec: str, path: str, what: dict) -> None:
+    tmp = rec + ".part"
+    with open(tmp, "w", encoding="utf-8") as fh:
+        json.dump({"what": what, "sha256": file_sha256(path)}, fh, indent=1, default=float)
+    os.replace(tmp, rec)
+
+
+def builtin_what(kind: str, build: dict, fmi: int = 2) -> dict:
+    return {"builtin": kind, "build": build, "fmi": fmi}
+
+
+def model_what(path: str, name: str | None, fmi: int = 2) -> dict:
+    with open(path, "rb") as fh:
+        digest = hashlib.sha256(fh.read()).hexdigest()
+    return {"model_file": os.path.abspath(path), "sha256": digest, "name": name, "fmi": fmi}
+
+
+def build_builtin(kind: str, build: dict, path: str, fmi: int = 2) -> str:
+    """Build the FMU of a built-in model (robots/config.py) at `path`."""
+    from robofmu.fmu.build import build_fmu
+    from robofmu.robots.config import config_from_dict
+
+    cfg = config_from_dict(build, where="build")
+    blk = cfg.make_block(kind, builtin_stem(kind))
+    kw = {"fmi_version": fmi} if fmi != 2 else {}
+    build_fmu(blk, path, extra_cflags=["-O3"], jobs=1, **kw)
+    return path
+
+
+def build_model_file(model_path: str, name: str | None, path: str, fmi: int = 2) -> str:
+    from robofmu.codegen.loader import load_model
     from robofmu.fmu.build import build_fmu
 
-    cache_dir = os.path.abspath(cache_dir) if cache_dir else default_cache_dir()
-    key = cache_key(build, role)
-    path = os.path.join(cache_dir, key, role.replace("-", "_") + ".fmu")
-    if os.path.isfile(path):
+    model = load_model(model_path, name)
+    kw = {"fmi_version": fmi} if fmi != 2 else {}
+    build_fmu(model.compile(), path, extra_cflags=["-O3"], jobs=1, **kw)
+    return path
+
+
+def fmu_for(build: dict, kind: str, cache_dir: str | None = None, log=None, fmi: int = 2) -> str:
+    """Path of the cached FMU of a built-in model kind ("plant", "proposed", "trajectory", ...)."""
+    what = builtin_what(kind, build, fmi)
+    path, rec, ok = cached_entry(cache_dir, what, builtin_stem(kind))
+    if ok:
         return path
-    cfg = config_from_dict(build, where="build")
-    if role == "plant":
-        blk = cfg.plant_block()
-    else:
-        blk = cfg.controller_block(role)
     if log:
-        log(f"building {role} FMU -> {path}")
-    build_fmu(blk, path, step_size=1e-3)
-    with open(os.path.join(cache_dir, key, role.replace("-", "_") + ".build.json"), "w") as fh:
-        json.dump({"build": build, "role": role}, fh, indent=1, default=float)
+        log(f"building {kind} FMU -> {path}" + (" (cache entry was corrupt)" if os.path.exists(path) else ""))
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    build_builtin(kind, build, path, fmi)
+    _record(rec, path, what)
+    return path
+
+
+def fmu_for_model(model_path: str, name: str | None, cache_dir: str | None = None, log=None, fmi: int = 2) -> str:
+    """Path of the cached FMU of a model file (robofmu export without an output folder)."""
+    from robofmu.codegen.loader import model_name
+
+    what = model_what(model_path, name, fmi)
+    path, rec, ok = cached_entry(cache_dir, what, model_name(model_path, name))
+    if ok:
+        return path
+    if log:
+        log(f"building {model_path}{':' + name if name else ''} FMU -> {path}")
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    build_model_file(model_path, name, path, fmi)
+    _record(rec, path, what)
+    return path
+
+
+def store(what: dict, stem: str, built_path: str, cache_dir: str | None = None) -> str:
+    """Record an FMU built elsewhere (a worker process) under its cache key; returns the cached path."""
+    path, rec, ok = cached_entry(cache_dir, what, stem)
+    if os.path.abspath(built_path) != os.path.abspath(path):
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        os.replace(built_path, path)
+    _record(rec, path, what)
     return path

@@ -1,9 +1,10 @@
-"""robofmu.cosim.master: a fixed-step FMI 2.0 Co-Simulation master on fmpy.
+"""robofmu.cosim.master: a fixed-step co-simulation master for any graph of FMI 2.0 / 3.0 Co-Simulation FMUs, on fmpy.
 
-Connections are data: (``"src_instance.var"``, ``"dst_instance.var"``) pairs, resolved by name to
-value references once, before the loop (a vector name such as ``q`` expands to ``q[1]``, ``q[2]``
-in value-reference order, matrices column-major).  Communication times are t_k = t0 + k*h, never
-accumulated.  Two orderings (docs/cosim.md):
+Connections are data: (``"src_instance.var"``, ``"dst_instance.var"``) pairs, resolved by name to value
+references once, before the loop (a vector name such as ``q`` expands to ``q[1]``, ``q[2]`` in
+value-reference order, matrices column-major; an FMI 3 array variable is connected whole).  Real,
+Integer and Boolean variables can be connected (a Real into an Integer is refused) and recorded.
+Communication times are t_k = t0 + k*h, never accumulated.  Orderings (docs/cosim.md):
 
 gauss-seidel  at t_k, instances get their inputs in feedthrough order (an instance whose outputs
               depend directly on its inputs, like a controller's tau on q, gets its inputs before
@@ -11,15 +12,17 @@ gauss-seidel  at t_k, instances get their inputs in feedthrough order (an instan
               at t_k; then every instance steps [t_k, t_k + h] with its inputs held.
 jacobi        at t_k, every output is read first, then every input is set, then all step: a
               direct-feedthrough output is seen with the inputs of t_{k-1} (one step of delay).
-gauss-seidel-pc  predictor-corrector on top of gauss-seidel: save every FMU state
-              (fmi2GetFMUstate), step with the inputs u_k, exchange at t_{k+1} to get u_{k+1},
-              restore (fmi2SetFMUstate), step again with (u_k + u_{k+1}) / 2 held; second order in
-              h for twice the cost (needs canGetAndSetFMUstate).
+gauss-seidel-pc  predictor-corrector on top of gauss-seidel: save every FMU state, step with the
+              inputs u_k, exchange at t_{k+1} to get u_{k+1}, restore, step again with
+              (u_k + u_{k+1}) / 2 held (Real links; Integer and Boolean keep u_k); second order in h
+              for twice the cost (needs canGetAndSetFMUstate).
 
-The loop uses fmpy's raw fmi2 calls on preallocated ctypes arrays.  An FMU status of fmi2Discard
-or worse (fmpy raises FMICallException), or an exchanged/recorded value that is non-finite or
-beyond `bound`, stops the run: the result keeps what was recorded so far, `complete = False` and
-a message naming the instance, the time and the status.
+An input that is neither connected nor given a start value keeps the FMU's own declared start.  The
+loop uses fmpy's raw fmi2/fmi3 calls on preallocated ctypes arrays; for graphs of FMI 2.0 FMUs it
+runs in C (cosim/c/stepper.c) on the function pointers fmpy resolved, with exactly the calls of the
+Python loop.  An FMU status of Discard or worse, or an exchanged/recorded Real that is non-finite or
+beyond `bound`, stops the run: the result keeps what was recorded so far, `complete = False` and a
+message naming the instance, the time and the status.
 """
 from __future__ import annotations
 
@@ -38,7 +41,15 @@ from ..codegen.errors import RobofmuError
 from . import cstep
 
 ORDERINGS = ("gauss-seidel", "jacobi", "gauss-seidel-pc")
-STATUS = {0: "fmi2OK", 1: "fmi2Warning", 2: "fmi2Discard", 3: "fmi2Error", 4: "fmi2Fatal", 5: "fmi2Pending"}
+STATUS = {0: "OK", 1: "Warning", 2: "Discard", 3: "Error", 4: "Fatal", 5: "Pending"}
+# buffer kinds: float64; int32 (FMI2 Integer/Enumeration, FMI3 Int32); int32 (FMI2 Boolean); bool (FMI3 Boolean)
+REAL, INT, BOOL2, BOOL3 = "real", "int", "bool2", "bool3"
+_CTYPE = {REAL: ctypes.c_double, INT: ctypes.c_int32, BOOL2: ctypes.c_int32, BOOL3: ctypes.c_bool}
+_NPTYPE = {REAL: np.float64, INT: np.int32, BOOL2: np.int32, BOOL3: np.bool_}
+_FMI2_NAME = {REAL: "Real", INT: "Integer", BOOL2: "Boolean"}
+_FMI3_NAME = {REAL: "Float64", INT: "Int32", BOOL3: "Boolean"}
+MAX_STEPS = 10**9  # refuse runs that could never finish
+MAX_RECORD_BYTES = 8 * 2**30
 
 
 class CosimError(RobofmuError):
@@ -49,7 +60,7 @@ class CosimError(RobofmuError):
 class InstanceSpec:
     """One FMU instance: a name, the .fmu (or extracted directory) and start values by variable name.
 
-    start: {"K2": [30, 30], "q0[1]": 0.1, ...}; vector names expand like in connections.
+    start: {"K2": [30, 30], "q0[1]": 0.1, "n": 3, "on": True}; vector names expand like in connections.
     """
 
     name: str
@@ -60,7 +71,7 @@ class InstanceSpec:
 @dataclass
 class CosimResult:
     time: np.ndarray  # (K,)
-    data: np.ndarray  # (K, len(columns))
+    data: np.ndarray  # (K, len(columns)), Integer and Boolean columns as floats
     columns: list[str]  # "instance.variable"
     complete: bool
     message: str
@@ -68,6 +79,8 @@ class CosimResult:
     wall_seconds: float
     h: float
     ordering: str
+    units: dict = field(default_factory=dict)  # column -> unit string ("" if none)
+    interrupted: bool = False
 
     def get(self, instance: str, var: str) -> np.ndarray:
         """(K, n) array of `instance.var` (a vector name collects var[1..n]; a scalar gives (K, 1))."""
@@ -89,7 +102,7 @@ class _Stop(Exception):
 
 
 # ---------------------------------------------------------------------------------------------
-# loading
+# instances
 
 
 def _unzip_dir(fmu_path: str, cache: dict) -> str:
@@ -102,6 +115,38 @@ def _unzip_dir(fmu_path: str, cache: dict) -> str:
     return cache[fmu_path]
 
 
+@dataclass
+class _Elem:
+    """One connectable/recordable unit: an FMI 2 scalar, or an FMI 3 scalar or whole array."""
+
+    name: str
+    vr: int
+    count: int
+    kind: str  # REAL / INT / BOOL3
+    causality: str
+    variable: object
+    names: list  # column names of its values
+
+
+def _kind(fmi: int, type_: str, where: str) -> str:
+    if fmi == 2:
+        if type_ == "Real":
+            return REAL
+        if type_ in ("Integer", "Enumeration"):
+            return INT
+        if type_ == "Boolean":
+            return BOOL2
+    else:
+        if type_ == "Float64":
+            return REAL
+        if type_ in ("Int32", "Enumeration"):
+            return INT
+        if type_ == "Boolean":
+            return BOOL3
+    raise CosimError(f"{where}: type {type_} is not supported by the master (FMI {fmi}: "
+                     + ("Real, Integer, Enumeration, Boolean" if fmi == 2 else "Float64, Int32, Enumeration, Boolean") + ")")
+
+
 class _Inst:
     def __init__(self, spec: InstanceSpec, unzipdir: str):
         from fmpy import read_model_description
@@ -109,32 +154,129 @@ class _Inst:
         self.name = spec.name
         self.spec = spec
         self.unzipdir = unzipdir
-        self.md = read_model_description(unzipdir)
+        try:
+            self.md = read_model_description(unzipdir)
+        except Exception as e:
+            raise CosimError(f"instance {spec.name}: {spec.fmu}: modelDescription.xml cannot be read: {e}") from None
         if self.md.coSimulation is None:
-            raise CosimError(f"instance {spec.name}: {spec.fmu} is not a Co-Simulation FMU")
+            raise CosimError(f"instance {spec.name}: {spec.fmu} has no Co-Simulation interface (Model Exchange only)")
+        self.fmi = 3 if str(self.md.fmiVersion).startswith("3") else 2
         self.vars = {v.name: v for v in self.md.modelVariables}
         self.order = [v.name for v in self.md.modelVariables]
-        # output name -> set of input names it depends on directly (ModelStructure)
+        # output name -> names of the inputs it depends on directly (ModelStructure)
         self.deps: dict[str, set] = {}
         for o in self.md.outputs:
             self.deps[o.variable.name] = {d.name for d in (o.dependencies or [])}
-        self.feedthrough = any(self.deps.values())
         self.slave = None
+        self.label = f"{self.name} ({os.path.basename(spec.fmu)})"
 
-    def expand(self, var: str, where: str) -> list:
-        """Variable name -> the model variables it denotes (itself, or var[...] elements)."""
+    def _count(self, v) -> int:
+        dims = getattr(v, "dimensions", None) or []
+        n = 1
+        for d in dims:
+            if d.start is not None:
+                n *= int(d.start)
+            else:  # size given by a structural parameter
+                ref = next((w for w in self.md.modelVariables if w.valueReference == d.valueReference), None)
+                n *= int(ref.start) if ref is not None and ref.start is not None else 1
+        return n
+
+    def elem(self, v, where: str) -> _Elem:
+        n = self._count(v)
+        names = [v.name] if n == 1 else [f"{v.name}[{i + 1}]" for i in range(n)]
+        return _Elem(v.name, v.valueReference, n, _kind(self.fmi, v.type, f"{where}: {self.name}.{v.name}"),
+                     v.causality, v, names)
+
+    def expand(self, var: str, where: str) -> list[_Elem]:
+        """Variable name -> the elements it denotes (itself, or var[...] elements)."""
         if var in self.vars:
-            return [self.vars[var]]
+            return [self.elem(self.vars[var], where)]
         out = [self.vars[n] for n in self.order if n.startswith(var + "[") and n.endswith("]")
-               and "[" not in n[len(var) + 1 : -1]]
+               and "[" not in n[len(var) + 1: -1]]
         if not out:
             stem = sorted({n.split("[")[0] for n in self.order})
             raise CosimError(f"{where}: {self.name} has no variable {var!r} (has: {', '.join(stem)})")
-        return out
+        return [self.elem(v, where) for v in out]
+
+    # -- raw calls (fmpy's bound ctypes functions) ---------------------------------------------
+
+    def instantiate(self, t0: float, t_stop: float, call):
+        if self.fmi == 2:
+            from fmpy.fmi2 import FMU2Slave
+
+            s = FMU2Slave(guid=self.md.guid, unzipDirectory=self.unzipdir,
+                          modelIdentifier=self.md.coSimulation.modelIdentifier, instanceName=self.name)
+            try:
+                s.instantiate(loggingOn=False)
+            except Exception as e:
+                raise _Stop(f"{self.label}: fmi2Instantiate failed: {e}") from None
+            self.slave = s
+            call(self, "fmi2SetupExperiment", t0, s.fmi2SetupExperiment, s.component, 0, 0.0, t0, 1, t_stop)
+        else:
+            from fmpy.fmi3 import FMU3Slave
+
+            s = FMU3Slave(guid=self.md.guid, unzipDirectory=self.unzipdir,
+                          modelIdentifier=self.md.coSimulation.modelIdentifier, instanceName=self.name)
+            try:
+                s.instantiate(loggingOn=False)
+            except Exception as e:
+                raise _Stop(f"{self.label}: fmi3InstantiateCoSimulation failed: {e}") from None
+            self.slave = s
+
+    def enter_init(self, t0, t_stop, call):
+        s = self.slave
+        if self.fmi == 2:
+            call(self, "fmi2EnterInitializationMode", t0, s.fmi2EnterInitializationMode, s.component)
+        else:
+            call(self, "fmi3EnterInitializationMode", t0, s.fmi3EnterInitializationMode, s.component, False, 0.0,
+                 t0, True, t_stop)
+
+    def exit_init(self, t0, call):
+        s = self.slave
+        f = s.fmi2ExitInitializationMode if self.fmi == 2 else s.fmi3ExitInitializationMode
+        call(self, f"fmi{self.fmi}ExitInitializationMode", t0, f, s.component)
+
+    def fname(self, what: str, kind: str) -> str:
+        return f"fmi2{what}{_FMI2_NAME[kind]}" if self.fmi == 2 else f"fmi3{what}{_FMI3_NAME[kind]}"
+
+    def getter(self, kind: str):
+        return getattr(self.slave, self.fname("Get", kind))
+
+    def setter(self, kind: str):
+        return getattr(self.slave, self.fname("Set", kind))
+
+    def stepper(self):
+        s = self.slave
+        if self.fmi == 2:
+            step, c = s.fmi2DoStep, s.component
+            return lambda t, h: step(c, t, h, 1)
+        step, c = s.fmi3DoStep, s.component
+        ev, term, early, last = ctypes.c_bool(), ctypes.c_bool(), ctypes.c_bool(), ctypes.c_double()
+        refs = (ctypes.byref(ev), ctypes.byref(term), ctypes.byref(early), ctypes.byref(last))
+
+        def do(t, h):
+            step(c, t, h, True, *refs)
+            if term.value:
+                raise _Stop(f"{self.label}: fmi3DoStep asked to terminate the simulation at t = {t + h:.10g} s")
+        return do
+
+    def terminate(self):
+        s = self.slave
+        if s is None:
+            return
+        try:
+            (s.fmi2Terminate if self.fmi == 2 else s.fmi3Terminate)(s.component)
+        except Exception:
+            pass
+        try:
+            s.freeInstance()
+        except Exception:
+            pass
+        self.slave = None
 
 
-def _arr(n: int):
-    return (ctypes.c_double * max(n, 1))()
+def _arr(kind: str, n: int):
+    return (_CTYPE[kind] * max(n, 1))()
 
 
 def _vrarr(vrs):
@@ -144,18 +286,55 @@ def _vrarr(vrs):
     return a
 
 
+class _Side:
+    """One side of a link or a record group: an instance, value references and a typed buffer."""
+
+    def __init__(self, inst: _Inst, elems: list[_Elem]):
+        self.inst = inst
+        self.kind = elems[0].kind
+        self.vrs = [e.vr for e in elems]
+        self.vr = _vrarr(self.vrs)
+        self.nvr = len(elems)
+        self.n = sum(e.count for e in elems)
+        self.buf = _arr(self.kind, self.n)
+        self.view = np.frombuffer(self.buf, dtype=_NPTYPE[self.kind], count=self.n)
+        self.names = [nm for e in elems for nm in e.names]
+        self.get = self.set = None
+
+    def bind(self, getter: bool):
+        """Raw call closures: FMI 2 (c, vr, nvr, buf), FMI 3 (c, vr, nvr, buf, nValues)."""
+        inst = self.inst
+        c = inst.slave.component
+        f = inst.getter(self.kind) if getter else inst.setter(self.kind)
+        what = "Get" if getter else "Set"
+        name = inst.fname(what, self.kind)
+        vr, nvr, buf, n = self.vr, self.nvr, self.buf, self.n
+        if inst.fmi == 2:
+            call = lambda: f(c, vr, nvr, buf)  # noqa: E731
+        else:
+            call = lambda: f(c, vr, nvr, buf, n)  # noqa: E731
+        if getter:
+            self.get, self.get_name = call, name
+        else:
+            self.set, self.set_name = call, name
+
+
 @dataclass
 class _Link:
-    """One group of values moved from one source instance to one destination instance."""
+    """One group of values moved from one source instance to one destination instance (one type)."""
 
-    src: _Inst
-    dst: _Inst
-    src_vr: object
-    dst_vr: object
-    buf: object
-    n: int
-    view: np.ndarray = None
-    names: list = None
+    src: _Side
+    dst: _Side
+    names: list  # (src element name, dst element name)
+    feeds: bool  # some destination element is an input that an output of dst depends on directly
+
+    @property
+    def real(self) -> bool:
+        return self.src.kind == REAL
+
+    def transfer(self):
+        if self.dst.buf is not self.src.buf:
+            self.dst.view[:] = self.src.view
 
 
 class Master:
@@ -163,24 +342,28 @@ class Master:
 
     def __init__(self, instances: list[InstanceSpec], connections: list[tuple[str, str]], h: float,
                  t_stop: float, t0: float = 0.0, ordering: str = "gauss-seidel", record: list[str] | None = None,
-                 record_every: int = 1, bound: float = 1e8, check_inputs: bool = True, where: str = "cosim",
+                 record_every: int = 1, bound: float = 1e8, check_inputs: bool = False, where: str = "cosim",
                  compiled: bool = True):
         if not (isinstance(h, (int, float)) and math.isfinite(h) and h > 0):
             raise CosimError(f"{where}: step = {h!r}: the communication step must be a finite number > 0")
-        if not (math.isfinite(t_stop) and t_stop > t0):
+        if not (math.isfinite(t_stop) and math.isfinite(t0) and t_stop > t0):
             raise CosimError(f"{where}: stop_time = {t_stop!r}: must be finite and > start time {t0}")
         if ordering not in ORDERINGS:
             raise CosimError(f"{where}: ordering = {ordering!r}: must be one of {list(ORDERINGS)}")
-        if int(record_every) != record_every or record_every < 1:
+        if isinstance(record_every, bool) or int(record_every) != record_every or record_every < 1:
             raise CosimError(f"{where}: record_every = {record_every!r}: must be a positive integer")
+        steps = (t_stop - t0) / h
+        if not steps < MAX_STEPS:
+            raise CosimError(f"{where}: step = {h!r}: {steps:.3g} steps over [{t0:g}, {t_stop:g}] s exceeds the limit "
+                             f"of {MAX_STEPS:.0e} steps")
         self.h, self.t0, self.t_stop, self.ordering = float(h), float(t0), float(t_stop), ordering
-        self.K = int(round((t_stop - t0) / h))
+        self.K = int(round(steps))
         if abs(self.K * h - (t_stop - t0)) > 1e-9 * max(1.0, abs(t_stop)):
             raise CosimError(f"{where}: step = {h!r}: must divide the simulated time {t_stop - t0:g} s")
         self.record_every = int(record_every)
         self.bound = float(bound)
         self.where = where
-        self.compiled = bool(compiled)  # C inner loop for gauss-seidel/jacobi; False: the Python reference loop
+        self.compiled = bool(compiled)
         unz: dict = {}
         names = [s.name for s in instances]
         if len(set(names)) != len(names):
@@ -191,13 +374,21 @@ class Master:
             if not os.path.exists(s.fmu):
                 raise CosimError(f"{where}: instance {s.name}: FMU file {s.fmu!r} not found")
             fresh = s.fmu not in unz and not os.path.isdir(s.fmu)
-            d = _unzip_dir(s.fmu, unz)
+            try:
+                d = _unzip_dir(s.fmu, unz)
+            except Exception as e:
+                raise CosimError(f"{where}: instance {s.name}: {s.fmu} is not a readable FMU archive: {e}") from None
             if fresh:
                 self._cleanups.append(weakref.finalize(self, shutil.rmtree, d, True))
             self.inst[s.name] = _Inst(s, d)
         self._resolve_connections(connections, check_inputs)
         self._resolve_start()
         self._resolve_record(record)
+        nrec = self.K // self.record_every + 2
+        if nrec * (len(self.columns) + 1) * 8 > MAX_RECORD_BYTES:
+            raise CosimError(f"{where}: recording {len(self.columns)} columns at {nrec:.3g} times needs "
+                             f"{nrec * (len(self.columns) + 1) * 8 / 2**30:.3g} GiB, over the limit of "
+                             f"{MAX_RECORD_BYTES / 2**30:.0f} GiB; increase output_interval or record fewer variables")
 
     # -- resolution ----------------------------------------------------------------------------
 
@@ -210,114 +401,149 @@ class Master:
         return self.inst[iname], var
 
     def _resolve_connections(self, connections, check_inputs):
-        pairs = []  # (src inst, src var, dst inst, dst var) element-wise
+        pairs = []  # (src inst, src elem, dst inst, dst elem)
         seen_dst = {}
         for c in connections:
             if not (isinstance(c, (list, tuple)) and len(c) == 2):
                 raise CosimError(f"{self.where}: connection = {c!r}: must be a pair [source, destination]")
             si, sv = self._split(c[0], "connection source")
             di, dv = self._split(c[1], "connection destination")
-            se, de = si.expand(sv, f"{self.where}: connection {c[0]!r}"), di.expand(dv, f"{self.where}: connection {c[1]!r}")
-            if len(se) != len(de):
-                raise CosimError(f"{self.where}: connection {c!r}: {c[0]} has {len(se)} elements, {c[1]} has {len(de)}")
-            for a, b in zip(se, de):
-                if a.causality != "output":
-                    raise CosimError(f"{self.where}: connection source {si.name}.{a.name}: causality is {a.causality}, must be output")
-                if b.causality != "input":
-                    raise CosimError(f"{self.where}: connection destination {di.name}.{b.name}: causality is {b.causality}, must be input")
-                key = (di.name, b.name)
+            se = si.expand(sv, f"{self.where}: connection {c[0]!r}")
+            de = di.expand(dv, f"{self.where}: connection {c[1]!r}")
+            if sum(e.count for e in se) != sum(e.count for e in de):
+                raise CosimError(f"{self.where}: connection {list(c)!r}: {c[0]} has {sum(e.count for e in se)} "
+                                 f"elements, {c[1]} has {sum(e.count for e in de)}")
+            for e in se:
+                if e.causality != "output":
+                    raise CosimError(f"{self.where}: connection source {si.name}.{e.name}: causality is {e.causality}, "
+                                     "must be output")
+            for e in de:
+                if e.causality != "input":
+                    raise CosimError(f"{self.where}: connection destination {di.name}.{e.name}: causality is "
+                                     f"{e.causality}, must be input")
+            if {e.kind == REAL for e in se} != {e.kind == REAL for e in de}:
+                raise CosimError(f"{self.where}: connection {list(c)!r}: type mismatch: {si.name}.{se[0].name} is "
+                                 f"{se[0].variable.type}, {di.name}.{de[0].name} is {de[0].variable.type}")
+            if len(se) != len(de) and not (len(se) == 1 or len(de) == 1):
+                raise CosimError(f"{self.where}: connection {list(c)!r}: cannot match {len(se)} to {len(de)} elements")
+            if len(se) == len(de):
+                for a, b in zip(se, de):
+                    if a.count != b.count:
+                        raise CosimError(f"{self.where}: connection {list(c)!r}: {a.name} has {a.count} values, "
+                                         f"{b.name} {b.count}")
+                    pairs.append((si, [a], di, [b]))
+            else:
+                pairs.append((si, se, di, de))
+            for e in de:
+                key = (di.name, e.name)
                 if key in seen_dst:
-                    raise CosimError(f"{self.where}: {di.name}.{b.name} is connected twice ({seen_dst[key]} and {si.name}.{a.name})")
-                seen_dst[key] = f"{si.name}.{a.name}"
-                pairs.append((si, a, di, b))
+                    raise CosimError(f"{self.where}: {di.name}.{e.name} is connected twice ({seen_dst[key]} and {c[0]})")
+                seen_dst[key] = c[0]
         self.connected = set(seen_dst)
         if check_inputs:
             for inst in self.inst.values():
                 given = set()
                 for k in inst.spec.start:
-                    given |= {v.name for v in inst.expand(k, f"{self.where}: {inst.name}.start.{k}")}
+                    given |= {e.name for e in inst.expand(k, f"{self.where}: {inst.name}.start.{k}")}
                 for v in inst.md.modelVariables:
                     if v.causality == "input" and (inst.name, v.name) not in self.connected and v.name not in given:
                         raise CosimError(f"{self.where}: input {inst.name}.{v.name} is neither connected nor given a start value")
-        # group by (src, dst), keep element order
         groups: dict = {}
-        for si, a, di, b in pairs:
-            groups.setdefault((si.name, di.name), []).append((a, b))
+        for si, se, di, de in pairs:
+            key = (si.name, di.name, se[0].kind, de[0].kind)
+            g = groups.setdefault(key, ([], []))
+            g[0].extend(se)
+            g[1].extend(de)
         self.links: list[_Link] = []
-        for (sn, dn), lst in groups.items():
-            n = len(lst)
-            link = _Link(self.inst[sn], self.inst[dn], _vrarr([a.valueReference for a, _ in lst]),
-                         _vrarr([b.valueReference for _, b in lst]), _arr(n), n,
-                         names=[(a.name, b.name) for a, b in lst])
-            link.view = np.frombuffer(link.buf, dtype=np.float64, count=n)
-            self.links.append(link)
-        # Gauss-Seidel order: destinations whose sources have feedthrough come after those sources
+        for (sn, dn, _, _), (se, de) in groups.items():
+            src, dst = _Side(self.inst[sn], se), _Side(self.inst[dn], de)
+            if src.kind == dst.kind:
+                dst.buf, dst.view = src.buf, src.view  # one buffer: get then set, no copy
+            dsti = self.inst[dn]
+            feeds = any(e.name in d for e in de for d in dsti.deps.values())
+            self.links.append(_Link(src, dst, list(zip(src.names, dst.names)), feeds))
         self.gs_links = self._feedthrough_order()
 
     def _feedthrough_order(self) -> list[_Link]:
-        """Order links so that a link from a feedthrough instance S runs after every link into S."""
+        """Links in Gauss-Seidel order: a link out of instance S comes after every link into S that one
+        of S's outputs depends on directly; a cycle through direct feedthrough is an algebraic loop."""
         remaining = list(self.links)
-        done_dst: set = set()
         out = []
         while remaining:
             progress = False
             for link in list(remaining):
-                src = link.src
-                needs = [l2 for l2 in remaining if l2.dst is src and l2 is not link] if src.feedthrough else []
-                if self._feeds_through(link) and needs:
+                s = link.src.inst
+                if any(l2.dst.inst is s and l2.feeds for l2 in remaining if l2 is not link):
                     continue
                 out.append(link)
                 remaining.remove(link)
-                done_dst.add(link.dst.name)
                 progress = True
             if not progress:
-                names = [f"{l.src.name}->{l.dst.name}" for l in remaining]
+                names = [f"{lk.src.inst.name}->{lk.dst.inst.name}" for lk in remaining]
                 raise CosimError(f"{self.where}: algebraic loop through direct feedthrough in connections {names}")
         return out
 
-    def _feeds_through(self, link: _Link) -> bool:
-        return any(link.src.deps.get(a) for a, _ in link.names)
-
     def _resolve_start(self):
         for inst in self.inst.values():
-            vrs, vals = [], []
+            groups: dict = {}
             for k, val in inst.spec.start.items():
                 elems = inst.expand(k, f"{self.where}: {inst.name}.start.{k}")
-                arr = np.atleast_1d(np.asarray(val, dtype=float)).ravel() if not isinstance(val, str) else None
-                if arr is None or (arr.size not in (1, len(elems))):
-                    raise CosimError(f"{self.where}: {inst.name}.start.{k} = {val!r}: needs {len(elems)} number(s)")
+                n = sum(e.count for e in elems)
+                raw = val if isinstance(val, (list, tuple)) else [val]
+                if any(isinstance(x, str) for x in raw):
+                    raise CosimError(f"{self.where}: {inst.name}.start.{k} = {val!r}: String start values are not supported")
+                arr = np.atleast_1d(np.asarray(raw, dtype=float)).ravel()
+                if arr.size not in (1, n):
+                    raise CosimError(f"{self.where}: {inst.name}.start.{k} = {val!r}: needs {n} number(s)")
                 if arr.size == 1:
-                    arr = np.full(len(elems), arr[0])
+                    arr = np.full(n, arr[0])
                 if not np.all(np.isfinite(arr)):
                     raise CosimError(f"{self.where}: {inst.name}.start.{k} = {val!r}: must be finite")
-                for v, x in zip(elems, arr):
-                    if v.causality not in ("parameter", "input"):
-                        raise CosimError(f"{self.where}: {inst.name}.start.{k}: {v.name} has causality {v.causality}; only parameters and inputs take start values")
-                    vrs.append(v.valueReference)
-                    vals.append(float(x))
-            inst.start_vrs, inst.start_vals = vrs, vals
+                k0 = 0
+                for e in elems:
+                    if e.causality not in ("parameter", "input"):
+                        raise CosimError(f"{self.where}: {inst.name}.start.{k}: {e.name} has causality {e.causality}; "
+                                         "only parameters and inputs take start values")
+                    vals = arr[k0:k0 + e.count]
+                    if e.kind != REAL and np.any(vals != np.round(vals)):
+                        raise CosimError(f"{self.where}: {inst.name}.start.{k} = {val!r}: {e.name} is "
+                                         f"{e.variable.type}, needs whole numbers")
+                    g = groups.setdefault(e.kind, ([], []))
+                    g[0].append(e)
+                    g[1].extend(vals.tolist())
+                    k0 += e.count
+            inst.start_groups = []
+            for kind, (elems, vals) in groups.items():
+                side = _Side(inst, elems)
+                side.view[:] = np.asarray(vals, dtype=_NPTYPE[kind])
+                inst.start_groups.append(side)
 
     def _resolve_record(self, record):
-        if record is None:
+        if record is None:  # every output (a connected input repeats its source; an unconnected one is constant)
             record = [f"{i.name}.{v.name}" for i in self.inst.values() for v in i.md.modelVariables
-                      if v.causality in ("output", "input")]
-        cols, per = [], {}
+                      if v.causality == "output"]
+        per: dict = {}
+        seen = set()
         for ref in record:
             inst, var = self._split(ref, "record")
-            for v in inst.expand(var, f"{self.where}: record {ref!r}"):
-                if v.type != "Real":
-                    raise CosimError(f"{self.where}: record {ref!r}: {v.name} is {v.type}; only Real variables are recorded")
-                cols.append(f"{inst.name}.{v.name}")
-                per.setdefault(inst.name, []).append(v.valueReference)
-        self.columns = cols
-        self.rec = []  # (inst, vr array, buffer, view, column slice)
+            for e in inst.expand(var, f"{self.where}: record {ref!r}"):
+                if (inst.name, e.name) in seen:
+                    continue
+                seen.add((inst.name, e.name))
+                per.setdefault((inst.name, e.kind), []).append(e)
+        self.rec = []  # (side, column slice)
+        self.columns, self.units = [], {}
         k = 0
-        for iname, vrs in per.items():
-            buf = _arr(len(vrs))
-            self.rec.append((self.inst[iname], _vrarr(vrs), buf, np.frombuffer(buf, np.float64, len(vrs)), slice(k, k + len(vrs))))
-            k += len(vrs)
-        # columns grouped per instance in the order above
-        self.columns = [c for iname in per for c in cols if c.split(".", 1)[0] == iname]
+        for (iname, kind), elems in per.items():
+            side = _Side(self.inst[iname], elems)
+            self.rec.append((side, slice(k, k + side.n)))
+            k += side.n
+            for e in elems:
+                unit = getattr(getattr(e.variable, "declaredType", None), "unit", None) or getattr(e.variable, "unit", None) or ""
+                for nm in e.names:
+                    col = f"{iname}.{nm}"
+                    self.columns.append(col)
+                    self.units[col] = unit
 
     # -- running -------------------------------------------------------------------------------
 
@@ -327,143 +553,92 @@ class Master:
         try:
             return fn(*args)
         except FMICallException as e:
-            raise _Stop(f"{inst.name} ({os.path.basename(inst.spec.fmu)}): {fname} returned "
-                        f"{STATUS.get(e.status, e.status)} at t = {t:.10g} s") from None
+            raise _Stop(f"{inst.label}: {fname} returned {STATUS.get(e.status, e.status)} at t = {t:.10g} s") from None
+        except OSError as e:  # an access violation inside the FMU's own code (where ctypes can catch it)
+            raise _Stop(f"{inst.label}: {fname} crashed at t = {t:.10g} s: {e}") from None
 
     def _instantiate(self):
-        from fmpy.fmi2 import FMU2Slave
-
         for inst in self.inst.values():
-            s = FMU2Slave(guid=inst.md.guid, unzipDirectory=inst.unzipdir,
-                          modelIdentifier=inst.md.coSimulation.modelIdentifier, instanceName=inst.name)
-            s.instantiate(loggingOn=False)
-            inst.slave = s
-            c = s.component
-            self._call(inst, "fmi2SetupExperiment", self.t0, s.fmi2SetupExperiment, c, 0, 0.0, self.t0, 1, self.t_stop)
-            if inst.start_vrs:
-                n = len(inst.start_vrs)
-                vals = _arr(n)
-                for i, x in enumerate(inst.start_vals):
-                    vals[i] = x
-                self._call(inst, "fmi2SetReal (start values)", self.t0, s.fmi2SetReal, c, _vrarr(inst.start_vrs), n, vals)
-            self._call(inst, "fmi2EnterInitializationMode", self.t0, s.fmi2EnterInitializationMode, c)
-        # initial exchange in initialization mode: feedthrough order, twice (a chain of two settles)
-        for _ in range(2):
-            self._exchange_gs(self.t0)
+            inst.instantiate(self.t0, self.t_stop, self._call)
+            for side in inst.start_groups:
+                side.bind(getter=False)
+                self._call(inst, side.set_name + " (start values)", self.t0, side.set)
+            inst.enter_init(self.t0, self.t_stop, self._call)
+        for L in self.links:
+            L.src.bind(getter=True)
+            L.dst.bind(getter=False)
+        for side, _ in self.rec:
+            side.bind(getter=True)
+        # initial exchange in initialization mode: feedthrough order, once per instance so that a chain
+        # of dependencies settles (the controller's initial observer state depends on the plant's qd(0))
+        for _ in range(max(2, len(self.inst))):
+            for L in self.gs_links:
+                self._xfer(L, self.t0, check=False)
         for inst in self.inst.values():
-            self._call(inst, "fmi2ExitInitializationMode", self.t0, inst.slave.fmi2ExitInitializationMode, inst.slave.component)
+            inst.exit_init(self.t0, self._call)
 
-    def _exchange_gs(self, t):
-        for L in self.gs_links:
-            s, d = L.src.slave, L.dst.slave
-            self._call(L.src, "fmi2GetReal", t, s.fmi2GetReal, s.component, L.src_vr, L.n, L.buf)
-            self._call(L.dst, "fmi2SetReal", t, d.fmi2SetReal, d.component, L.dst_vr, L.n, L.buf)
+    def _xfer(self, L: _Link, t: float, check: bool = True):
+        self._call(L.src.inst, L.src.get_name, t, L.src.get)
+        if check and L.real and not (np.max(np.abs(L.src.view)) <= self.bound):
+            raise _Stop(self._blowup(L, t))
+        L.transfer()
+        self._call(L.dst.inst, L.dst.set_name, t, L.dst.set)
 
     def _terminate(self):
         for inst in self.inst.values():
-            s = inst.slave
-            if s is None:
-                continue
-            try:
-                s.fmi2Terminate(s.component)
-            except Exception:
-                pass
-            try:
-                s.freeInstance()
-            except Exception:
-                pass
-            inst.slave = None
+            inst.terminate()
 
-    def run(self, progress: bool = False, desc: str = "") -> CosimResult:
-        from fmpy.fmi1 import FMICallException
+    def can_compile(self) -> bool:
+        return self.compiled and all(i.fmi == 2 for i in self.inst.values())
 
+    def run(self, progress: bool = False, desc: str = "", sink=None) -> CosimResult:
+        """Run the whole horizon.  sink: optional object with `.data`, `.times` arrays to record into
+        (shared memory for isolated runs) and `.rows` (a 1-element array updated as rows land)."""
         K, h, t0, m = self.K, self.h, self.t0, self.record_every
         nrec = K // m + 1 + (1 if K % m else 0)
-        data = np.full((nrec, len(self.columns)), np.nan)
-        times = np.full(nrec, np.nan)
-        bound = self.bound
+        if sink is None:
+            data = np.full((nrec, len(self.columns)), np.nan)
+            times = np.full(nrec, np.nan)
+            rows = np.zeros(1, dtype=np.int64)
+        else:
+            data, times, rows = sink.data, sink.times, sink.rows
         pc = self.ordering == "gauss-seidel-pc"
         gs = self.ordering in ("gauss-seidel", "gauss-seidel-pc")
         links = self.gs_links if gs else self.links
-        rec = self.rec
         insts = list(self.inst.values())
-        steppers = [(i, i.slave) for i in insts]
-        link_calls = []
         states = []
         row = 0
         k = 0
-        message, complete = "", True
+        message, complete, interrupted = "", True, False
         bar = _Progress(K, desc or self.where, progress and K >= 20000)
         tic = _time.perf_counter()
         try:
             self._instantiate()
-            steppers = [(i, i.slave.fmi2DoStep, i.slave.component) for i in insts]
-            link_calls = [(L, L.src.slave.fmi2GetReal, L.src.slave.component, L.dst.slave.fmi2SetReal,
-                           L.dst.slave.component, L.src_vr, L.dst_vr, L.n, L.buf, L.view) for L in links]
-            rec_calls = [(i.slave.fmi2GetReal, i.slave.component, vr, len(view), buf, view, sl, i) for i, vr, buf, view, sl in rec]
-            bar_every = max(1, K // 200)
-            u_k = [np.zeros(L.n) for L in links]
-            states = [(i, ctypes.c_void_p()) for i in insts] if pc else []
             if pc and not all(i.md.coSimulation.canGetAndSetFMUstate for i in insts):
-                raise _Stop("ordering gauss-seidel-pc needs canGetAndSetFMUstate in every FMU")
-            stepper = cstep.load() if self.compiled else None
+                bad = [i.name for i in insts if not i.md.coSimulation.canGetAndSetFMUstate]
+                raise _Stop(f"{self.where}: ordering gauss-seidel-pc needs canGetAndSetFMUstate in every FMU ({bad} cannot)")
+            states = [(i, ctypes.c_void_p()) for i in insts] if pc else []
+            bar_every = max(1, K // 200)
+            stepper = cstep.load() if self.can_compile() else None
             if stepper is not None:
-                k, row, failure = self._run_compiled(stepper, links, insts, states, data, times, bar, bar_every)
+                k, row, failure = self._run_compiled(stepper, links, insts, states, data, times, rows, bar, bar_every)
                 if failure:
                     raise _Stop(failure)
-            while stepper is None:
-                t = t0 + k * h
-                last = k == K
-                try:
-                    if gs:
-                        for L, get, cs, set_, cd, svr, dvr, n, buf, view in link_calls:
-                            get(cs, svr, n, buf)
-                            set_(cd, dvr, n, buf)
-                            if not (np.max(np.abs(view)) <= bound):
-                                raise _Stop(self._blowup(L, view, t))
-                        if k % m == 0 or last:
-                            self._record(rec_calls, data, times, row, t)
-                            row += 1
-                    else:
-                        for L, get, cs, set_, cd, svr, dvr, n, buf, view in link_calls:
-                            get(cs, svr, n, buf)
-                            if not (np.max(np.abs(view)) <= bound):
-                                raise _Stop(self._blowup(L, view, t))
-                        if k % m == 0 or last:
-                            self._record(rec_calls, data, times, row, t)
-                            row += 1
-                        for L, get, cs, set_, cd, svr, dvr, n, buf, view in link_calls:
-                            set_(cd, dvr, n, buf)
-                    if last:
-                        break
-                    if pc:
-                        for j, L in enumerate(links):
-                            u_k[j][:] = L.view
-                        for inst, st in states:
-                            self._call(inst, "fmi2GetFMUstate", t, inst.slave.fmi2GetFMUstate, inst.slave.component, ctypes.byref(st))
-                        self._step_all(steppers, t, h, FMICallException)
-                        for L, get, cs, set_, cd, svr, dvr, n, buf, view in link_calls:
-                            get(cs, svr, n, buf)
-                            set_(cd, dvr, n, buf)
-                        for inst, st in states:
-                            self._call(inst, "fmi2SetFMUstate", t, inst.slave.fmi2SetFMUstate, inst.slave.component, st)
-                        for j, (L, get, cs, set_, cd, svr, dvr, n, buf, view) in enumerate(link_calls):
-                            view[:] = 0.5 * (u_k[j] + view)
-                            set_(cd, dvr, n, buf)
-                    self._step_all(steppers, t, h, FMICallException)
-                except FMICallException as e:  # a get/set in the loop
-                    raise _Stop(f"{self.where}: an fmi2GetReal/fmi2SetReal returned {STATUS.get(e.status, e.status)} at t = {t:.10g} s") from None
-                k += 1
-                if k % bar_every == 0:
-                    bar.update(k)
+            else:
+                k, row = self._run_python(links, insts, states, data, times, rows, bar, bar_every, gs, pc)
         except _Stop as e:
             complete, message = False, e.message
+            k, row = getattr(self, "_k", k), int(rows[0])
+        except KeyboardInterrupt:
+            complete, interrupted, message = False, True, "interrupted (Ctrl-C)"
+            row = int(rows[0])
         finally:
             bar.close()
-            for inst, st in (states if pc else []):
+            for inst, st in states:
                 if st.value and inst.slave is not None:
                     try:
-                        inst.slave.fmi2FreeFMUstate(inst.slave.component, ctypes.byref(st))
+                        (inst.slave.fmi2FreeFMUstate if inst.fmi == 2 else inst.slave.fmi3FreeFMUState)(
+                            inst.slave.component, ctypes.byref(st))
                     except Exception:
                         pass
             self._terminate()
@@ -472,46 +647,107 @@ class Master:
         wall = _time.perf_counter() - tic
         if complete:
             message = f"completed {K} steps of h = {h:g} s ({self.ordering}) in {wall:.2f} s"
+        elif interrupted:
+            message = f"interrupted (Ctrl-C) at t = {t0 + k * h:.10g} s after {k} of {K} steps"
         return CosimResult(times[:row].copy(), data[:row].copy(), list(self.columns), complete, message, k, wall, h,
-                           self.ordering)
+                           self.ordering, dict(self.units), interrupted)
 
-    @staticmethod
-    def _step_all(steppers, t, h, exc):
-        for inst, step, c in steppers:
+    def _run_python(self, links, insts, states, data, times, rows, bar, bar_every, gs, pc):
+        K, h, t0, m = self.K, self.h, self.t0, self.record_every
+        steppers = [(i, i.stepper()) for i in insts]
+        real_links = [(j, L) for j, L in enumerate(links) if L.real]
+        u_k = {j: np.zeros(L.src.n) for j, L in real_links}
+        k, row = 0, 0
+        while True:
+            self._k = k
+            t = t0 + k * h
+            last = k == K
+            if gs:
+                for L in links:
+                    self._xfer(L, t)
+                if k % m == 0 or last:
+                    self._record(data, times, row, t)
+                    row += 1
+                    rows[0] = row
+            else:
+                for L in links:
+                    self._call(L.src.inst, L.src.get_name, t, L.src.get)
+                    if L.real and not (np.max(np.abs(L.src.view)) <= self.bound):
+                        raise _Stop(self._blowup(L, t))
+                if k % m == 0 or last:
+                    self._record(data, times, row, t)
+                    row += 1
+                    rows[0] = row
+                for L in links:
+                    L.transfer()
+                    self._call(L.dst.inst, L.dst.set_name, t, L.dst.set)
+            if last:
+                return k, row
+            if pc:
+                for j, L in real_links:
+                    u_k[j][:] = L.src.view
+                for inst, st in states:
+                    f = inst.slave.fmi2GetFMUstate if inst.fmi == 2 else inst.slave.fmi3GetFMUState
+                    self._call(inst, "GetFMUstate", t, f, inst.slave.component, ctypes.byref(st))
+                self._step_all(steppers, t, h)
+                for L in links:
+                    if L.real:
+                        self._xfer(L, t + h, check=False)
+                for inst, st in states:
+                    f = inst.slave.fmi2SetFMUstate if inst.fmi == 2 else inst.slave.fmi3SetFMUState
+                    self._call(inst, "SetFMUstate", t, f, inst.slave.component, st)
+                for j, L in real_links:
+                    L.src.view[:] = 0.5 * (u_k[j] + L.src.view)
+                    L.transfer()
+                    self._call(L.dst.inst, L.dst.set_name, t, L.dst.set)
+            self._step_all(steppers, t, h)
+            k += 1
+            if k % bar_every == 0:
+                bar.update(k)
+
+    def _step_all(self, steppers, t, h):
+        from fmpy.fmi1 import FMICallException
+
+        for inst, step in steppers:
             try:
-                step(c, t, h, 1)
-            except exc as e:
-                raise _Stop(f"{inst.name} ({os.path.basename(inst.spec.fmu)}): fmi2DoStep returned "
-                            f"{STATUS.get(e.status, e.status)} at t = {t:.10g} s (step to {t + h:.10g} s)") from None
+                step(t, h)
+            except FMICallException as e:
+                raise _Stop(f"{inst.label}: fmi{inst.fmi}DoStep returned {STATUS.get(e.status, e.status)} at "
+                            f"t = {t:.10g} s (step to {t + h:.10g} s)") from None
+            except OSError as e:
+                raise _Stop(f"{inst.label}: fmi{inst.fmi}DoStep crashed at t = {t:.10g} s: {e}") from None
 
-    def _record(self, rec_calls, data, times, row, t):
-        for get, c, vr, n, buf, view, sl, inst in rec_calls:
-            get(c, vr, n, buf)
-            data[row, sl] = view
-            if not (np.max(np.abs(view)) <= self.bound):
+    def _record(self, data, times, row, t):
+        for side, sl in self.rec:
+            self._call(side.inst, side.get_name, t, side.get)
+            data[row, sl] = side.view
+            if side.kind == REAL and not (np.max(np.abs(side.view)) <= self.bound):
                 times[row] = t
-                raise _Stop(self._rec_blowup(inst, view, sl, t))
+                raise _Stop(self._rec_blowup(side, sl, t))
         times[row] = t
 
-    def _rec_blowup(self, inst, view, sl, t) -> str:
-        bad = int(np.argmax(~np.isfinite(view) | (np.abs(view) > self.bound)))
+    def _rec_blowup(self, side: _Side, sl, t) -> str:
+        v = side.view
+        bad = int(np.argmax(~np.isfinite(v) | (np.abs(v) > self.bound)))
         col = self.columns[sl.start + bad]
-        return (f"{inst.name}: recorded value {col} = {view[bad]:g} is non-finite or beyond the bound "
+        return (f"{side.inst.name}: recorded value {col} = {v[bad]:g} is non-finite or beyond the bound "
                 f"{self.bound:g} at t = {t:.10g} s (state blew up)")
 
-    def _run_compiled(self, run_c, links, insts, states, data, times, bar, chunk):
+    def _run_compiled(self, run_c, links, insts, states, data, times, rows, bar, chunk):
         """The inner loop in C (cosim/c/stepper.c): the same fmi2 calls in the same order as the
         Python loop, on fmpy's resolved function pointers; failures become the same messages.
         `states` holds the FMU-state handles of gauss-seidel-pc (freed by the caller).
         Returns (k, row, failure message or None) as the Python loop leaves them."""
         K, h, t0 = self.K, self.h, self.t0
         clinks = (cstep.Link * max(1, len(links)))()
-        saves = [_arr(L.n) for L in links]  # u_k of the predictor-corrector
+        saves = [_arr(REAL, L.src.n) for L in links]  # u_k of the predictor-corrector
         for j, L in enumerate(links):
-            s_, d_ = L.src.slave, L.dst.slave
-            clinks[j] = cstep.Link(cstep.fn_pointer(s_, "fmi2GetReal"), s_.component, cstep.fn_pointer(d_, "fmi2SetReal"),
-                                   d_.component, cstep.address(L.src_vr), cstep.address(L.dst_vr), L.n, cstep.address(L.buf),
-                                   cstep.address(saves[j]))
+            s_, d_ = L.src.inst.slave, L.dst.inst.slave
+            kind = 0 if L.real else 1
+            get, set_ = L.src.inst.fname("Get", L.src.kind), L.dst.inst.fname("Set", L.dst.kind)
+            clinks[j] = cstep.Link(cstep.fn_pointer(s_, get), s_.component, cstep.fn_pointer(d_, set_),
+                                   d_.component, cstep.address(L.src.vr), cstep.address(L.dst.vr), L.src.n,
+                                   cstep.address(L.src.buf), cstep.address(saves[j]), kind)
         handles = dict((id(i), st) for i, st in states)
         csteps = (cstep.Stepper * len(insts))()
         for i, inst in enumerate(insts):
@@ -521,16 +757,19 @@ class Master:
                                       cstep.fn_pointer(inst.slave, "fmi2SetFMUstate") if st is not None else None,
                                       ctypes.addressof(st) if st is not None else None)
         crecs = (cstep.Rec * max(1, len(self.rec)))()
-        for r, (inst, vr, buf, view, sl) in enumerate(self.rec):
-            crecs[r] = cstep.Rec(cstep.fn_pointer(inst.slave, "fmi2GetReal"), inst.slave.component, cstep.address(vr),
-                                 len(view), sl.start, cstep.address(buf))
+        for r, (side, sl) in enumerate(self.rec):
+            s_ = side.inst.slave
+            get = side.inst.fname("Get", side.kind)
+            crecs[r] = cstep.Rec(cstep.fn_pointer(s_, get), s_.component, cstep.address(side.vr), side.n, sl.start,
+                                 cstep.address(side.buf), 0 if side.kind == REAL else 1)
         out = cstep.Outcome()
         k, row = 0, 0
         while k <= K:
             k_end = min(K, k + chunk - 1)
-            run_c(cstep.ORDERING_CODES[self.ordering], t0, h, k, k_end, K, self.record_every, clinks, len(links), csteps, len(insts),
-                  crecs, len(self.rec), data.ctypes.data, times.ctypes.data, data.shape[1], row, self.bound, out)
+            run_c(cstep.ORDERING_CODES[self.ordering], t0, h, k, k_end, K, self.record_every, clinks, len(links), csteps,
+                  len(insts), crecs, len(self.rec), data.ctypes.data, times.ctypes.data, data.shape[1], row, self.bound, out)
             k, row = out.k, out.row
+            rows[0] = row
             if out.kind != cstep.OK:
                 return k, row, self._compiled_failure(out, links, insts, t0 + k * h)
             bar.update(min(k, K))
@@ -538,24 +777,30 @@ class Master:
 
     def _compiled_failure(self, out, links, insts, t) -> str:
         status = STATUS.get(out.status, out.status)
-        if out.kind in (cstep.GET, cstep.SET, cstep.REC_GET):
-            return f"{self.where}: an fmi2GetReal/fmi2SetReal returned {status} at t = {t:.10g} s"
+        if out.kind in (cstep.GET, cstep.SET):
+            L = links[out.index]
+            side = L.src if out.kind == cstep.GET else L.dst
+            return (f"{side.inst.label}: {side.inst.fname('Get' if out.kind == cstep.GET else 'Set', side.kind)} "
+                    f"returned {status} at t = {t:.10g} s")
+        if out.kind == cstep.REC_GET:
+            side, _ = self.rec[out.index]
+            return f"{side.inst.label}: {side.inst.fname('Get', side.kind)} returned {status} at t = {t:.10g} s"
         if out.kind == cstep.LINK_BOUND:
-            return self._blowup(links[out.index], links[out.index].view, t)
+            return self._blowup(links[out.index], t)
         if out.kind == cstep.REC_BOUND:
-            inst, vr, buf, view, sl = self.rec[out.index]
-            return self._rec_blowup(inst, view, sl, t)
+            side, sl = self.rec[out.index]
+            return self._rec_blowup(side, sl, t)
         inst = insts[out.index]
         if out.kind in (cstep.GETSTATE, cstep.SETSTATE):
             fname = "fmi2GetFMUstate" if out.kind == cstep.GETSTATE else "fmi2SetFMUstate"
-            return f"{inst.name} ({os.path.basename(inst.spec.fmu)}): {fname} returned {status} at t = {t:.10g} s"
-        return (f"{inst.name} ({os.path.basename(inst.spec.fmu)}): fmi2DoStep returned "
-                f"{status} at t = {t:.10g} s (step to {t + self.h:.10g} s)")
+            return f"{inst.label}: {fname} returned {status} at t = {t:.10g} s"
+        return f"{inst.label}: fmi2DoStep returned {status} at t = {t:.10g} s (step to {t + self.h:.10g} s)"
 
-    def _blowup(self, L: _Link, view, t) -> str:
-        bad = int(np.argmax(~np.isfinite(view) | (np.abs(view) > self.bound)))
-        return (f"{L.src.name}: output {L.src.name}.{L.names[bad][0]} = {view[bad]:g} is non-finite or beyond the bound "
-                f"{self.bound:g} at t = {t:.10g} s (state blew up)")
+    def _blowup(self, L: _Link, t) -> str:
+        v = L.src.view
+        bad = int(np.argmax(~np.isfinite(v) | (np.abs(v) > self.bound)))
+        return (f"{L.src.inst.name}: output {L.src.inst.name}.{L.names[bad][0]} = {v[bad]:g} is non-finite or beyond "
+                f"the bound {self.bound:g} at t = {t:.10g} s (state blew up)")
 
 
 class _Progress:

@@ -1,32 +1,36 @@
-"""robofmu.cosim.scenario: TOML scenario files -> FMUs -> co-simulation -> results.csv + summary.json.
-
-A scenario runs one or more controllers, each against its own plant instance (docs/cosim.md has
-the full key reference):
+"""robofmu.cosim.scenario: a scenario is an FMU graph; TOML (or SSP) -> FMUs -> co-simulation -> results.
 
     [scenario]   description, start_time, stop_time, step, ordering, output_interval, bound,
-                 connections, record, plots, reference
-    [build]      a build configuration, same keys as codegen/config.py (arm, model, trajectory, ...)
-    [plant]      fmu (optional prebuilt .fmu), start (start values / parameters)
-    [controllers.<label>]  kind, fmu, start, plant_start
+                 connections, record, report, reference
+    [build]      defaults for the built-in robofmu models (robots/config.py keys: arm, model,
+                 trajectory, disturbance, plant, controller, network)
+    [instances.<name>]
+        model = "plant" | "proposed" | "comparison" | "model-based" | "trajectory" | "disturbance"
+                (a built-in model) or "path/to/model.py[:NAME]" (a Model declaration, exported here)
+        fmu   = "path/to/any.fmu"          (any FMI 2.0 or 3.0 Co-Simulation FMU; instead of model)
+        start = { name = value, ... }      parameter and input start values
+        build = { ... }                    built-in models only: overrides of [build] for this instance
 
-Instances are named `plant_<label>` and `<label>`; connections and record entries are written
-with the roles `plant.` / `controller.`.  Everything is checked before anything is simulated; a
-bad scenario raises ScenarioError naming the file, the key and the value.
+Connections are `["a.y", "b.u"]` pairs or `"a.y -> b.u"` strings; a vector name connects every
+element.  An input that is neither connected nor given a start value keeps the FMU's own start.
+Everything is checked before anything is simulated (docs/scenario.md has every key); a bad scenario
+raises ScenarioError naming the file, the key and the value.  docs/scenario.md also says how the
+paper report (Figures 3-10 and the paper's metrics) finds its loops in a graph; any other graph gets
+generic plots.
 """
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
+import re
 import sys
 from dataclasses import dataclass, field
-from types import SimpleNamespace
 
 import numpy as np
 
-from ..codegen.controllers import KINDS
 from ..codegen.errors import ModelError, RobofmuError
-from .fmucache import fmu_for
 from .master import ORDERINGS, CosimError, CosimResult, InstanceSpec, Master
 
 if sys.version_info >= (3, 11):
@@ -34,14 +38,12 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-TOP_KEYS = {"scenario", "build", "plant", "controllers"}
-SCENARIO_KEYS = {"description", "start_time", "stop_time", "step", "ordering", "output_interval", "bound",
-                 "connections", "record", "plots", "reference"}
-PLANT_KEYS = {"fmu", "start"}
-CONTROLLER_KEYS = {"kind", "fmu", "start", "plant_start"}
-DEFAULT_CONNECTIONS = [["plant.q", "controller.q"], ["plant.qd", "controller.qd"], ["controller.tau", "plant.tau"]]
-PLANT_RECORD = ["q", "qd", "tau", "tau_f", "tau_bias"]
-ARM_PARAMS = ("m", "l", "lc", "I", "g")
+TOP_KEYS = {"scenario", "build", "instances"}
+SCENARIO_KEYS = {"base", "description", "start_time", "stop_time", "step", "ordering", "output_interval", "bound",
+                 "connections", "record", "report", "reference", "fmi"}
+INSTANCE_KEYS = {"model", "fmu", "start", "build"}
+REPORTS = ("auto", "paper", "generic", "none")
+_NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
 
 class ScenarioError(RobofmuError, ValueError):
@@ -53,12 +55,18 @@ class ScenarioError(RobofmuError, ValueError):
 
 
 @dataclass
-class ControllerRun:
-    label: str
-    kind: str
-    fmu: str | None
-    start: dict
-    plant_start: dict
+class Instance:
+    name: str
+    kind: str  # "builtin" | "model" | "fmu"
+    model: str | None = None  # built-in kind, or the model spec "path.py[:NAME]" (absolute path)
+    fmu: str | None = None  # prebuilt FMU (absolute path)
+    start: dict = field(default_factory=dict)
+    build: dict = field(default_factory=dict)  # built-in models: the effective build table
+
+    @property
+    def source(self) -> str:
+        return {"builtin": f"built-in model {self.model!r}", "model": f"model file {self.model}",
+                "fmu": f"FMU {self.fmu}"}[self.kind]
 
 
 @dataclass
@@ -71,25 +79,33 @@ class Scenario:
     ordering: str
     output_interval: float
     bound: float
-    connections: list
-    record: list
-    plots: list
+    instances: dict[str, Instance]
+    connections: list[tuple[str, str]]
+    record: list | None  # None: every input and output of every instance
+    report: str
     reference: bool
     build: dict
-    plant_fmu: str | None
-    plant_start: dict
-    controllers: list[ControllerRun]
+    fmi: int = 2  # FMI version of the FMUs robofmu builds for this scenario
+    ssp: str | None = None  # the SSP archive this scenario was read from
+
+    @property
+    def record_every(self) -> int:
+        return int(round(self.output_interval / self.step))
 
 
 @dataclass
 class RunResult:
     scenario: Scenario
     out_dir: str
-    runs: dict[str, CosimResult]  # label -> raw master result
-    signals: dict[str, dict]  # label -> named (K, n) arrays (see signals_for_figures)
+    result: CosimResult
     summary: dict
     complete: bool
     fmus: dict = field(default_factory=dict)
+    loops: dict = field(default_factory=dict)  # controller instance -> paper signals (robots.report)
+
+    @property
+    def signals(self) -> dict:
+        return self.loops
 
 
 # ---------------------------------------------------------------------------------------------
@@ -114,31 +130,41 @@ def _start_table(file, key, v):
     _table(file, key, v)
     for k, x in v.items():
         vals = x if isinstance(x, list) else [x]
-        if not vals or any(isinstance(e, bool) or not isinstance(e, (int, float)) or not math.isfinite(e) for e in vals):
-            raise ScenarioError(file, f"{key}.{k}", x, "a start value must be a finite number or a list of them")
+        ok = vals and all((isinstance(e, (int, float)) and (isinstance(e, bool) or math.isfinite(e))) for e in vals)
+        if not ok:
+            raise ScenarioError(file, f"{key}.{k}", x, "a start value must be a finite number, true/false, or a list of them")
     return dict(v)
 
 
-def _fmu_path(file, key, v):
-    if not isinstance(v, str):
-        raise ScenarioError(file, key, v, "must be a path to a .fmu file")
-    p = v if os.path.isabs(v) else os.path.join(os.path.dirname(os.path.abspath(file)), v)
-    if not os.path.exists(p):
-        raise ScenarioError(file, key, v, f"FMU file not found ({p})")
-    return p
+def _path(file, key, v, what):
+    if not isinstance(v, str) or not v:
+        raise ScenarioError(file, key, v, f"must be a path to {what}")
+    return v if os.path.isabs(v) else os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(file)), v))
 
 
-def _refs(file, key, v, pairs: bool):
-    if not isinstance(v, list):
-        raise ScenarioError(file, key, v, "must be a list")
-    for item in v:
-        items = item if pairs else [item]
-        if pairs and not (isinstance(item, list) and len(item) == 2):
-            raise ScenarioError(file, key, item, "each connection is a pair [\"plant.var\", \"controller.var\"]")
-        for r in items:
-            if not (isinstance(r, str) and r.split(".", 1)[0] in ("plant", "controller") and "." in r and r.split(".", 1)[1]):
-                raise ScenarioError(file, key, r, "must be 'plant.<variable>' or 'controller.<variable>'")
-    return [list(i) if pairs else i for i in v]
+def parse_connection(file, key, item) -> tuple[str, str]:
+    """["a.y", "b.u"] or "a.y -> b.u" -> ("a.y", "b.u")."""
+    if isinstance(item, str):
+        parts = [p.strip() for p in item.split("->")]
+        if len(parts) != 2:
+            raise ScenarioError(file, key, item, "a connection string is 'source.output -> destination.input'")
+        item = parts
+    if not (isinstance(item, list) and len(item) == 2 and all(isinstance(r, str) for r in item)):
+        raise ScenarioError(file, key, item, "each connection is [\"source.output\", \"destination.input\"] or "
+                            "\"source.output -> destination.input\"")
+    for r in item:
+        inst, _, var = r.partition(".")
+        if not (inst and var):
+            raise ScenarioError(file, key, item, f"{r!r} must be 'instance.variable'")
+    return item[0], item[1]
+
+
+def merge(base: dict, over: dict) -> dict:
+    """Deep merge of TOML tables (over wins)."""
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        out[k] = merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else copy.deepcopy(v)
+    return out
 
 
 def load_toml(file: str, what: str, sections: set, error=None) -> dict:
@@ -150,6 +176,10 @@ def load_toml(file: str, what: str, sections: set, error=None) -> dict:
             d = tomllib.load(fh)
     except FileNotFoundError:
         raise error(file, "file", file, f"{what} file not found") from None
+    except IsADirectoryError:
+        raise error(file, "file", file, f"is a directory, not a {what} file") from None
+    except UnicodeDecodeError as e:
+        raise error(file, "file", file, f"not a text file: {e}") from None
     except tomllib.TOMLDecodeError as e:
         raise error(file, "file", file, f"not valid TOML: {e}") from None
     for k in d:
@@ -159,355 +189,459 @@ def load_toml(file: str, what: str, sections: set, error=None) -> dict:
 
 
 def parse_scenario(path: str) -> Scenario:
-    """Read and check a scenario file (everything that can be checked without the FMUs)."""
+    """Read and check a scenario file: TOML (.toml) or an SSP archive (.ssp)."""
     file = str(path)
+    if file.lower().endswith(".ssp"):
+        from .ssp import import_ssp
+
+        return import_ssp(file)
+    return scenario_from_dict(load_with_base(file), file)
+
+
+def load_with_base(file: str, _seen=None) -> dict:
+    """The scenario table of `file`, deep-merged over its `[scenario] base` file (recursively): a variant
+    names the scenario it changes and gives only what differs (lists such as connections replace)."""
     d = load_toml(file, "scenario", TOP_KEYS)
+    base = d.get("scenario", {}).get("base") if isinstance(d.get("scenario"), dict) else None
+    if base is None:
+        return d
+    seen = set(_seen or ()) | {os.path.abspath(file)}
+    p = _path(file, "scenario.base", base, "a base scenario file")
+    if p in seen:
+        raise ScenarioError(file, "scenario.base", base, "the base chain loops back to this file")
+    if not os.path.isfile(p):
+        raise ScenarioError(file, "scenario.base", base, f"base scenario file not found ({p})")
+    parent = load_with_base(p, seen)
+    # paths in the base stay relative to the base's folder
+    for inst in parent.get("instances", {}).values():
+        for k in ("fmu", "model"):
+            v = inst.get(k) if isinstance(inst, dict) else None
+            if isinstance(v, str) and (k == "fmu" or v.split(":")[0].endswith(".py")) and not os.path.isabs(v):
+                inst[k] = os.path.normpath(os.path.join(os.path.dirname(p), v))
+    d["scenario"] = {k: v for k, v in d["scenario"].items() if k != "base"}
+    return merge(parent, d)
+
+
+def scenario_from_dict(d: dict, file: str) -> Scenario:
+    """Check a scenario table (everything that can be checked without the FMUs)."""
+    for k in d:
+        if k not in TOP_KEYS:
+            raise ScenarioError(file, k, d[k], f"unknown section; known: {sorted(TOP_KEYS)}")
     sc = _table(file, "scenario", d.get("scenario", {}))
     for k in sc:
         if k not in SCENARIO_KEYS:
             raise ScenarioError(file, f"scenario.{k}", sc[k], f"unknown key; known: {sorted(SCENARIO_KEYS)}")
-    t0 = _num(file, "scenario.start_time", sc.get("start_time", 0.0))
     if "stop_time" not in sc:
         raise ScenarioError(file, "scenario.stop_time", None, "required")
-    t1 = _num(file, "scenario.stop_time", sc["stop_time"], positive=True)
-    if t1 <= t0:
-        raise ScenarioError(file, "scenario.stop_time", sc["stop_time"], f"must be > start_time = {t0}")
     if "step" not in sc:
         raise ScenarioError(file, "scenario.step", None, "required (the communication step in s)")
-    h = _num(file, "scenario.step", sc["step"], positive=True)
-    K = round((t1 - t0) / h)
-    if abs(K * h - (t1 - t0)) > 1e-9 * max(1.0, t1):
-        raise ScenarioError(file, "scenario.step", sc["step"], f"must divide stop_time - start_time = {t1 - t0:g} s")
-    ordering = sc.get("ordering", "gauss-seidel")
-    if ordering not in ORDERINGS:
-        raise ScenarioError(file, "scenario.ordering", ordering, f"must be one of {list(ORDERINGS)}")
-    dflt_out = h * max(1, round(1e-3 / h)) if abs(round(1e-3 / h) * h - 1e-3) < 1e-12 else h
-    dout = _num(file, "scenario.output_interval", sc.get("output_interval", dflt_out), positive=True)
-    m = round(dout / h)
-    if m < 1 or abs(m * h - dout) > 1e-9 * dout:
-        raise ScenarioError(file, "scenario.output_interval", dout, f"must be a whole multiple of step = {h:g}")
-    bound = _num(file, "scenario.bound", sc.get("bound", 1e6), positive=True)
-    conns = _refs(file, "scenario.connections", sc.get("connections", DEFAULT_CONNECTIONS), pairs=True)
-    record = _refs(file, "scenario.record", sc.get("record", []), pairs=False)
-    plots = sc.get("plots", ["paper"])
-    if not (isinstance(plots, list) and all(isinstance(p, str) for p in plots)):
-        raise ScenarioError(file, "scenario.plots", plots, "must be a list of figure-set names (e.g. [\"paper\"])")
+    h = sc["step"]
+    t0, t1, h, ordering, dout, bound = check_experiment(
+        file, sc.get("start_time", 0.0), sc["stop_time"], h, sc.get("ordering", "gauss-seidel"),
+        sc.get("output_interval", default_output_interval(h) if isinstance(h, (int, float)) and h > 0 else h),
+        sc.get("bound", 1e6))
+    report = sc.get("report", "auto")
+    if report not in REPORTS:
+        raise ScenarioError(file, "scenario.report", report, f"must be one of {list(REPORTS)}")
     ref = sc.get("reference", False)
     if not isinstance(ref, bool):
         raise ScenarioError(file, "scenario.reference", ref, "must be true or false")
     desc = sc.get("description", "")
     if not isinstance(desc, str):
         raise ScenarioError(file, "scenario.description", desc, "must be a string")
-
+    fmi = sc.get("fmi", 2)
+    if fmi not in (2, 3) or isinstance(fmi, bool):
+        raise ScenarioError(file, "scenario.fmi", fmi, "the FMI version of the FMUs robofmu builds: 2 or 3")
     build = _table(file, "build", d.get("build", {}))
-    pl = _table(file, "plant", d.get("plant", {}))
-    for k in pl:
-        if k not in PLANT_KEYS:
-            raise ScenarioError(file, f"plant.{k}", pl[k], f"unknown key; known: {sorted(PLANT_KEYS)}")
-    plant_fmu = _fmu_path(file, "plant.fmu", pl["fmu"]) if "fmu" in pl else None
-    plant_start = _start_table(file, "plant.start", pl.get("start", {}))
-    ctrls = _table(file, "controllers", d.get("controllers", {}))
-    if not ctrls:
-        raise ScenarioError(file, "controllers", ctrls, "at least one [controllers.<label>] table is needed")
-    runs = []
-    for label, c in ctrls.items():
-        key = f"controllers.{label}"
-        _table(file, key, c)
-        if not label.replace("_", "a").isalnum() or not label[0].isalpha():
-            raise ScenarioError(file, key, label, "a label must be an identifier (letters, digits, _)")
-        for k in c:
-            if k not in CONTROLLER_KEYS:
-                raise ScenarioError(file, f"{key}.{k}", c[k], f"unknown key; known: {sorted(CONTROLLER_KEYS)}")
-        kind = c.get("kind", label.replace("_", "-"))
-        if kind not in KINDS:
-            raise ScenarioError(file, f"{key}.kind", kind, f"unknown controller kind; known: {list(KINDS)}")
-        fmu = _fmu_path(file, f"{key}.fmu", c["fmu"]) if "fmu" in c else None
-        runs.append(ControllerRun(label, kind, fmu, _start_table(file, f"{key}.start", c.get("start", {})),
-                                  _start_table(file, f"{key}.plant_start", c.get("plant_start", {}))))
-    # the build table: every key checked by codegen/config.py
-    if plant_fmu is None or any(r.fmu is None for r in runs):
-        from ..codegen.config import config_from_dict
+    insts = _table(file, "instances", d.get("instances", {}))
+    if not insts:
+        raise ScenarioError(file, "instances", insts, "at least one [instances.<name>] table is needed")
+    instances: dict[str, Instance] = {}
+    from ..robots.config import BUILTIN_KINDS
 
-        try:
-            config_from_dict(build, where="build")
-        except ModelError as e:
-            raise ScenarioError(file, e.field.replace("build: ", "build."), e.value, e.reason) from None
-    return Scenario(file, desc, t0, t1, h, ordering, dout, bound, conns, record, plots, ref, build, plant_fmu,
-                    plant_start, runs)
+    for name, t in insts.items():
+        key = f"instances.{name}"
+        _table(file, key, t)
+        if not _NAME_RE.match(name):
+            raise ScenarioError(file, key, name, "an instance name must be an identifier (letters, digits, _)")
+        for k in t:
+            if k not in INSTANCE_KEYS:
+                raise ScenarioError(file, f"{key}.{k}", t[k], f"unknown key; known: {sorted(INSTANCE_KEYS)}")
+        if ("model" in t) == ("fmu" in t):
+            raise ScenarioError(file, key, sorted(t), "give exactly one of 'model' (built-in or model file) and 'fmu'")
+        start = _start_table(file, f"{key}.start", t.get("start", {}))
+        ib = _table(file, f"{key}.build", t.get("build", {}))
+        if "fmu" in t:
+            p = _path(file, f"{key}.fmu", t["fmu"], "an .fmu file")
+            if not os.path.isfile(p):
+                raise ScenarioError(file, f"{key}.fmu", t["fmu"], f"FMU file not found ({p})")
+            if ib:
+                raise ScenarioError(file, f"{key}.build", ib, "only built-in models take build settings")
+            instances[name] = Instance(name, "fmu", fmu=p, start=start)
+            continue
+        model = t["model"]
+        if not isinstance(model, str) or not model:
+            raise ScenarioError(file, f"{key}.model", model, f"a built-in model ({', '.join(BUILTIN_KINDS)}) or "
+                                "'path/to/model.py[:NAME]'")
+        if model in BUILTIN_KINDS:
+            instances[name] = Instance(name, "builtin", model=model, start=start, build=merge(build, ib))
+            continue
+        from ..codegen.loader import split_spec
+
+        mpath, mname = split_spec(model)
+        if not mpath.endswith(".py"):
+            raise ScenarioError(file, f"{key}.model", model, f"unknown built-in model; known: {list(BUILTIN_KINDS)} "
+                                "(or a model file 'path/to/model.py[:NAME]')")
+        p = _path(file, f"{key}.model", mpath, "a .py model file")
+        if not os.path.isfile(p):
+            raise ScenarioError(file, f"{key}.model", model, f"model file not found ({p})")
+        if ib:
+            raise ScenarioError(file, f"{key}.build", ib, "only built-in models take build settings")
+        instances[name] = Instance(name, "model", model=p + (f":{mname}" if mname else ""), start=start)
+    conns = sc.get("connections", [])
+    if not isinstance(conns, list):
+        raise ScenarioError(file, "scenario.connections", conns, "must be a list of connections")
+    connections = [parse_connection(file, "scenario.connections", c) for c in conns]
+    for a, b in connections:
+        for r in (a, b):
+            if r.split(".", 1)[0] not in instances:
+                raise ScenarioError(file, "scenario.connections", [a, b],
+                                    f"no instance {r.split('.', 1)[0]!r} (instances: {list(instances)})")
+    record = sc.get("record")
+    if record is not None:
+        if not (isinstance(record, list) and all(isinstance(r, str) and "." in r for r in record)):
+            raise ScenarioError(file, "scenario.record", record, "a list of 'instance.variable' names")
+        for r in record:
+            if r.split(".", 1)[0] not in instances:
+                raise ScenarioError(file, "scenario.record", r, f"no instance {r.split('.', 1)[0]!r}")
+    # built-in models: every build key checked by robots/config.py, per distinct build table
+    checked = []
+    for inst in instances.values():
+        if inst.kind == "builtin" and inst.build not in checked:
+            from ..robots.config import config_from_dict
+
+            try:
+                config_from_dict(inst.build, where="build")
+            except ModelError as e:
+                where = "build" if inst.build == build else f"instances.{inst.name}.build"
+                field_ = e.field[len("build: "):] if e.field.startswith("build: ") else e.field
+                raise ScenarioError(file, f"{where}.{field_}", e.value, e.reason) from None
+            checked.append(inst.build)
+    return Scenario(file, desc, t0, t1, h, ordering, dout, bound, instances, connections, record, report, ref, build,
+                    int(fmi))
 
 
-def _check_against_fmus(sc: Scenario, run: ControllerRun, mds: dict) -> None:
-    """Connections, start values and record entries against the FMUs' model descriptions."""
+def check_experiment(file, t0, t1, h, ordering, dout, bound, key="scenario"):
+    """The experiment settings, checked: (t0, t1, h, ordering, output_interval, bound)."""
+    t0 = _num(file, f"{key}.start_time", t0)
+    t1 = _num(file, f"{key}.stop_time", t1)
+    if t1 <= t0:
+        raise ScenarioError(file, f"{key}.stop_time", t1, f"must be > start_time = {t0:g}")
+    h = _num(file, f"{key}.step", h, positive=True)
+    steps = (t1 - t0) / h
+    if not steps <= 1e9:
+        raise ScenarioError(file, f"{key}.step", h, f"gives {steps:.3g} steps over {t1 - t0:g} s; the limit is 1e9")
+    K = round(steps)
+    if K < 1 or abs(K * h - (t1 - t0)) > 1e-9 * max(1.0, abs(t1)):
+        raise ScenarioError(file, f"{key}.step", h, f"must divide stop_time - start_time = {t1 - t0:g} s")
+    if ordering not in ORDERINGS:
+        raise ScenarioError(file, f"{key}.ordering", ordering, f"must be one of {list(ORDERINGS)}")
+    dout = _num(file, f"{key}.output_interval", dout, positive=True)
+    m = round(dout / h)
+    if m < 1 or abs(m * h - dout) > 1e-9 * dout:
+        raise ScenarioError(file, f"{key}.output_interval", dout, f"must be a whole multiple of step = {h:g}")
+    if K // m + 2 > 1e8:
+        raise ScenarioError(file, f"{key}.output_interval", dout, f"gives {K // m + 2:.3g} recorded rows; the limit "
+                            "is 1e8 (raise output_interval)")
+    bound = _num(file, f"{key}.bound", bound, positive=True)
+    return t0, t1, h, ordering, dout, bound
+
+
+def default_output_interval(h: float) -> float:
+    """1 ms when the step divides it, else the step."""
+    r = 1e-3 / h
+    if not (r < 1e12):
+        return h
+    m = round(r)
+    return h * max(1, m) if m >= 1 and abs(m * h - 1e-3) < 1e-12 else h
+
+
+# ---------------------------------------------------------------------------------------------
+# FMUs
+
+
+def resolve_fmus(sc: Scenario, cache_dir: str | None = None, log=None, jobs: int = 2) -> dict[str, str]:
+    """{instance: FMU path}: prebuilt files as given, built-in models and model files built (cached).
+
+    Distinct FMUs that are not cached yet are built in parallel worker processes (`jobs` at a time).
+    """
+    from . import fmucache
+
+    out: dict[str, str] = {}
+    todo = {}  # cache path -> (what, stem, builder args)
+    for inst in sc.instances.values():
+        if inst.kind == "fmu":
+            out[inst.name] = inst.fmu
+            continue
+        if inst.kind == "builtin":
+            what = fmucache.builtin_what(inst.model, inst.build, sc.fmi)
+            stem = fmucache.builtin_stem(inst.model)
+            job = ("builtin", inst.model, inst.build, sc.fmi)
+        else:
+            from ..codegen.loader import model_name, split_spec
+
+            mpath, mname = split_spec(inst.model)
+            what = fmucache.model_what(mpath, mname, sc.fmi)
+            stem = model_name(mpath, mname)
+            job = ("model", mpath, mname, sc.fmi)
+        path, rec, ok = fmucache.cached_entry(cache_dir, what, stem)
+        out[inst.name] = path
+        if not ok:
+            todo[path] = (what, stem, job)
+    if not todo:
+        return out
+    for path in todo:
+        if log:
+            log(f"building {todo[path][1]} FMU -> {path}")
+    items = list(todo.items())
+    if jobs > 1 and len(items) > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        ctx = mp.get_context("fork") if sys.platform.startswith("linux") else mp.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=min(jobs, len(items)), mp_context=ctx) as ex:
+            futs = [(path, what, stem, ex.submit(_build_job, job, path)) for path, (what, stem, job) in items]
+            for path, what, stem, fut in futs:
+                err = fut.result()
+                if err:
+                    raise RobofmuError(err)
+                fmucache.store(what, stem, path, cache_dir)
+    else:
+        for path, (what, stem, job) in items:
+            err = _build_job(job, path)
+            if err:
+                raise RobofmuError(err)
+            fmucache.store(what, stem, path, cache_dir)
+    return out
+
+
+def _build_job(job, path) -> str | None:
+    """Build one FMU (in a worker); returns an error message instead of raising (robofmu errors do not
+    pickle cleanly)."""
+    from . import fmucache
+
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    try:
+        if job[0] == "builtin":
+            fmucache.build_builtin(job[1], job[2], path, job[3])
+        else:
+            fmucache.build_model_file(job[1], job[2], path, job[3])
+    except RobofmuError as e:
+        return f"building {job[1]}: {e}"
+    return None
+
+
+def read_descriptions(sc: Scenario, fmus: dict) -> dict:
+    """{instance: fmpy ModelDescription}; an unreadable FMU is a ScenarioError naming it."""
+    from fmpy import read_model_description
+
+    mds = {}
+    cache = {}
+    for name, p in fmus.items():
+        if p not in cache:
+            cache[p] = _read_md(sc, name, p, read_model_description)
+        mds[name] = cache[p]
+    return mds
+
+
+def _read_md(sc, name, path, reader):
+    import zipfile
+
+    key = f"instances.{name}.fmu"
+    if not os.path.isfile(path):
+        raise ScenarioError(sc.path, key, path, "FMU file not found")
+    if not zipfile.is_zipfile(path):
+        raise ScenarioError(sc.path, key, path, "not an FMU: not a zip archive (truncated or a different file)")
+    try:
+        with zipfile.ZipFile(path) as z:
+            names = z.namelist()
+            bad = z.testzip()
+    except (zipfile.BadZipFile, OSError) as e:
+        raise ScenarioError(sc.path, key, path, f"not a readable zip archive: {e}") from None
+    if bad is not None:
+        raise ScenarioError(sc.path, key, path, f"corrupt archive member {bad}")
+    if "modelDescription.xml" not in names:
+        raise ScenarioError(sc.path, key, path, "not an FMU: no modelDescription.xml in the archive")
+    try:
+        md = reader(path)
+    except Exception as e:
+        raise ScenarioError(sc.path, key, path, f"modelDescription.xml is not valid: {e}") from None
+    if md.coSimulation is None:
+        raise ScenarioError(sc.path, key, path, "has no Co-Simulation interface (robofmu's master runs CS FMUs)")
+    mid = md.coSimulation.modelIdentifier
+    plat = "linux64" if str(md.fmiVersion).startswith("2") else "x86_64-linux"
+    binary = f"binaries/{plat}/{mid}.so"
+    if binary not in names:
+        have = sorted(n for n in names if n.startswith("binaries/"))
+        raise ScenarioError(sc.path, key, path, f"no binary for this platform ({binary}); the archive has {have or 'none'}")
+    return md
+
+
+def check_against_fmus(sc: Scenario, mds: dict) -> None:
+    """Connections, start values and record entries against the FMUs' model descriptions (no FMU is
+    loaded: the same rules the master applies, with the scenario's file and key in the message)."""
     file = sc.path
+    from .master import _Inst
 
-    def elems(md, var):
-        names = [v.name for v in md.modelVariables]
-        if var in names:
-            return [v for v in md.modelVariables if v.name == var]
-        return [v for v in md.modelVariables if v.name.startswith(var + "[") and v.name.endswith("]")]
+    class _MdInst(_Inst):
+        def __init__(self, name, md):  # noqa: D401 - a model-description-only instance
+            self.name, self.md = name, md
+            self.fmi = 3 if str(md.fmiVersion).startswith("3") else 2
+            self.vars = {v.name: v for v in md.modelVariables}
+            self.order = [v.name for v in md.modelVariables]
 
-    connected = set()
-    for pair in sc.connections:
-        found = []
-        for side, r in zip(("source", "destination"), pair):
-            role, var = r.split(".", 1)
-            es = elems(mds[role], var)
-            if not es:
-                have = sorted({v.name.split("[")[0] for v in mds[role].modelVariables})
-                raise ScenarioError(file, "scenario.connections", pair, f"the {role} FMU has no variable {var!r} (has: {', '.join(have)})")
-            want = "output" if side == "source" else "input"
-            bad = [e.name for e in es if e.causality != want]
+    insts = {n: _MdInst(n, md) for n, md in mds.items()}
+
+    def elems(inst, var, key, value):
+        try:
+            return inst.expand(var, file)
+        except CosimError as e:
+            raise ScenarioError(file, key, value, str(e).split(": ", 1)[-1]) from None
+
+    driven = {}
+    for a, b in sc.connections:
+        si, sv = a.split(".", 1)
+        di, dv = b.split(".", 1)
+        se = elems(insts[si], sv, "scenario.connections", [a, b])
+        de = elems(insts[di], dv, "scenario.connections", [a, b])
+        bad = [e for e in se if e.causality != "output"]
+        if bad:
+            raise ScenarioError(file, "scenario.connections", [a, b],
+                                f"{si}.{bad[0].name} has causality {bad[0].causality}; a connection source must be an output")
+        bad = [e for e in de if e.causality != "input"]
+        if bad:
+            raise ScenarioError(file, "scenario.connections", [a, b],
+                                f"{di}.{bad[0].name} has causality {bad[0].causality}; a connection destination must be an input")
+        ns, nd = sum(e.count for e in se), sum(e.count for e in de)
+        if ns != nd:
+            raise ScenarioError(file, "scenario.connections", [a, b], f"sizes differ ({ns} values vs {nd})")
+        for x, y in zip(se, de):
+            if (x.kind == "real") != (y.kind == "real"):
+                raise ScenarioError(file, "scenario.connections", [a, b],
+                                    f"type mismatch: {si}.{x.name} is {x.variable.type}, {di}.{y.name} is {y.variable.type}")
+        for e in de:
+            if (di, e.name) in driven:
+                raise ScenarioError(file, "scenario.connections", [a, b],
+                                    f"{di}.{e.name} already has a source ({driven[(di, e.name)]}); an input takes one source")
+            driven[(di, e.name)] = a
+    for name, inst in sc.instances.items():
+        for k, val in inst.start.items():
+            key = f"instances.{name}.start.{k}"
+            es = elems(insts[name], k, key, val)
+            bad = [e for e in es if e.causality not in ("parameter", "input")]
             if bad:
-                raise ScenarioError(file, "scenario.connections", pair,
-                                    f"{role}.{bad[0]} has causality {es[0].causality}; a connection {side} must be an {want}")
-            found.append(es)
-        if len(found[0]) != len(found[1]):
-            raise ScenarioError(file, "scenario.connections", pair, f"sizes differ ({len(found[0])} vs {len(found[1])})")
-        connected |= {(pair[1].split(".", 1)[0], e.name) for e in found[1]}
-    starts = {"plant": ({**sc.plant_start, **run.plant_start}, f"controllers.{run.label}.plant_start / plant.start"),
-              "controller": (run.start, f"controllers.{run.label}.start")}
-    for role, (st, key) in starts.items():
-        given = set()
-        for k, val in st.items():
-            es = elems(mds[role], k)
-            if not es:
-                raise ScenarioError(file, f"{key}.{k}", val, f"the {role} FMU has no variable {k!r}")
-            if any(e.causality not in ("parameter", "input") for e in es):
-                raise ScenarioError(file, f"{key}.{k}", val, f"{k} has causality {es[0].causality}; only parameters and inputs take start values")
+                raise ScenarioError(file, key, val, f"{bad[0].name} has causality {bad[0].causality}; only parameters "
+                                    "and inputs take start values")
             n = len(val) if isinstance(val, list) else 1
-            if n not in (1, len(es)):
-                raise ScenarioError(file, f"{key}.{k}", val, f"needs {len(es)} values (or one for all)")
-            given |= {e.name for e in es}
-        for v in mds[role].modelVariables:
-            if v.causality == "input" and (role, v.name) not in connected and v.name not in given:
-                raise ScenarioError(file, "scenario.connections", sc.connections,
-                                    f"input {role}.{v.name} is neither connected nor given a start value ({key})")
-    for r in sc.record:
-        role, var = r.split(".", 1)
-        if not elems(mds[role], var):
-            raise ScenarioError(file, "scenario.record", r, f"the {role} FMU has no variable {var!r}")
+            total = sum(e.count for e in es)
+            if n not in (1, total):
+                raise ScenarioError(file, key, val, f"needs {total} values (or one for all)")
+            if any(e.kind != "real" for e in es):
+                vals = val if isinstance(val, list) else [val]
+                if any(float(v) != round(float(v)) for v in vals):
+                    raise ScenarioError(file, key, val, f"{es[0].name} is {es[0].variable.type}: whole numbers only")
+    for r in sc.record or []:
+        i, var = r.split(".", 1)
+        elems(insts[i], var, "scenario.record", r)
 
 
 # ---------------------------------------------------------------------------------------------
 # running
 
 
-def _inst(role: str, label: str) -> str:
-    return f"plant_{label}" if role == "plant" else label
-
-
-def _to_inst(ref: str, label: str) -> str:
-    role, var = ref.split(".", 1)
-    return f"{_inst(role, label)}.{var}"
-
-
-def _signals(res: CosimResult, label: str, kind: str, plant_md, plant_start: dict) -> dict:
-    """The reference's signal dict (codegen/reference.closed_loop_signals) from recorded variables."""
-    from ..codegen.reference import approximation_error
-
-    P, C = f"plant_{label}", label
-    sig = {"time": res.time}
-    for key in ("q", "qd", "tau_f", "tau_bias"):
-        if res.has(P, key):
-            sig[key] = res.get(P, key)
-    for key in ("xd", "xd_dot", "z1", "z2", "tau", "alpha", "alpha_dot", "S1", "nn", "W_norm", "omega_hat"):
-        if res.has(C, key):
-            sig[key] = res.get(C, key)
-    if "nn" in sig and "tau_f" in sig and "tau_bias" in sig:
-        sig["omega"] = sig["nn"] - sig["tau_f"] - sig["tau_bias"]
-        try:
-            pa = _plant_arm_params(plant_md, plant_start)
-            n = sig["q"].shape[1]
-            from ..codegen.dynamics import build_arm_functions
-
-            shim = SimpleNamespace(plant=SimpleNamespace(arm_functions=build_arm_functions(n)), n=n, p_plant=pa,
-                                   controller=SimpleNamespace(options={"kind": kind}))
-            if sig["time"].size:
-                sig["eps"] = approximation_error(shim, sig)
-        except Exception:  # pragma: no cover - eps is a diagnostic only
-            pass
-    return sig
-
-
-def _plant_arm_params(md, start: dict) -> np.ndarray:
-    """[m, l, lc, I, g] of the plant instance: FMU start values with the scenario's overrides."""
-    out = []
-    for name in ARM_PARAMS:
-        es = [v for v in md.modelVariables if v.name == name or (v.name.startswith(name + "[") and v.name.endswith("]"))]
-        vals = [float(v.start) for v in es]
-        if name in start:
-            s = start[name]
-            s = s if isinstance(s, list) else [s] * len(vals)
-            vals = [float(x) for x in s]
-        for e in es:  # element-wise overrides like "m[1]"
-            if e.name in start and e.name != name:
-                vals[es.index(e)] = float(start[e.name])
-        out += vals
-    return np.asarray(out)
-
-
-def _metrics(sig: dict):
-    from ..codegen.reference import summary_metrics
-
-    if sig["time"].size < 2 or "z1" not in sig or "tau" not in sig:
-        return None
+def make_master(sc: Scenario, fmus: dict, record=None, compiled: bool = True) -> Master:
     try:
-        return summary_metrics(sig)
-    except (ValueError, KeyError):
-        return None
+        return Master([InstanceSpec(n, fmus[n], dict(i.start)) for n, i in sc.instances.items()], sc.connections,
+                      sc.step, sc.stop_time, sc.start_time, sc.ordering, record if record is not None else sc.record,
+                      sc.record_every, sc.bound, where=sc.path, compiled=compiled)
+    except CosimError as e:
+        raise ScenarioError(sc.path, "scenario", os.path.basename(sc.path), str(e).replace(f"{sc.path}: ", "")) from None
 
 
-def _reference_metrics(sc: Scenario, run: ControllerRun):
-    """CVODES reference (codegen/reference.py) for one controller, with the scenario's start values."""
-    from ..codegen.config import config_from_dict
-    from ..codegen.reference import closed_loop, closed_loop_signals, simulate_cvodes, summary_metrics
+def simulate(sc: Scenario, fmus: dict, progress: bool = True, quiet: bool = False, isolate: bool = True,
+             compiled: bool = True) -> CosimResult:
+    """Co-simulate the graph (FMUs already resolved and checked); writes nothing."""
+    master = make_master(sc, fmus, compiled=compiled)
+    if isolate:
+        from .isolate import run_isolated
 
-    cfg = config_from_dict(sc.build, where="build")
-    pb, cb = cfg.plant_block(), cfg.controller_block(run.kind)
-    ps = {**sc.plant_start, **run.plant_start}
-    cl = closed_loop(pb, cb, pb.params_with(**ps) if ps else None, cb.params_with(**run.start) if run.start else None)
-    tr = simulate_cvodes(cl, sc.stop_time, sc.output_interval)
-    return summary_metrics(closed_loop_signals(cl, tr))
-
-
-def build_fmus(sc: Scenario, cache_dir: str | None = None, log=None) -> dict:
-    """{"plant": path, label: path, ...}: prebuilt paths from the file, else built (cached) from [build]."""
-    out = {"plant": sc.plant_fmu or fmu_for(sc.build, "plant", cache_dir, log)}
-    for r in sc.controllers:
-        out[r.label] = r.fmu or fmu_for(sc.build, r.kind, cache_dir, log)
-    return out
-
-
-def run_scenario(path: str, out_dir: str, fmu_cache_dir: str | None = None, progress: bool = True,
-                 overrides: dict | None = None, quiet: bool = False) -> RunResult:
-    """Check the scenario, build/cached FMUs, co-simulate every controller, write results.
-
-    overrides: {"step": .., "stop_time": .., "ordering": .., "output_interval": .., "bound": ..}
-    replaces scenario keys (tests, convergence studies).
-    Writes out_dir/results.csv (time + `instance.variable` columns) and out_dir/summary.json.
-    """
-    sc = parse_scenario(path)
-    apply_overrides(sc, overrides)
-    log = None if quiet else (lambda s: print(s, file=sys.stderr))
-    fmus = build_fmus(sc, fmu_cache_dir, log)
-    result = simulate_scenario(sc, fmus, progress=progress, quiet=quiet)
-    write_outputs(out_dir, result.runs, result.summary)
-    result.out_dir = os.path.abspath(out_dir)
+        res = run_isolated(master, progress=progress)
+    else:
+        res = master.run(progress=progress, desc=os.path.basename(sc.path))
     if not quiet:
-        print(summary_table(result.summary))
-    return result
+        print(f"{os.path.basename(sc.path)}: {res.message}", file=sys.stderr)
+    return res
+
+
+def prepare(path_or_scenario, cache_dir: str | None = None, log=None, overrides: dict | None = None,
+            jobs: int = 2) -> tuple[Scenario, dict, dict]:
+    """Parse (unless given a Scenario), apply overrides, build/cached FMUs, check the graph against
+    them: (scenario, fmus, model descriptions).  Nothing is simulated."""
+    sc = path_or_scenario if isinstance(path_or_scenario, Scenario) else parse_scenario(path_or_scenario)
+    apply_overrides(sc, overrides)
+    fmus = resolve_fmus(sc, cache_dir, log, jobs=jobs)
+    mds = read_descriptions(sc, fmus)
+    check_against_fmus(sc, mds)
+    return sc, fmus, mds
 
 
 def apply_overrides(sc: Scenario, overrides: dict | None) -> None:
-    """Replace scenario keys in place (tests, convergence studies, sweeps)."""
-    for k, v in (overrides or {}).items():
-        if k not in ("step", "stop_time", "ordering", "output_interval", "bound"):
-            raise ScenarioError(str(sc.path), f"overrides.{k}", v, "cannot be overridden")
-        setattr(sc, k, v)
-    if overrides and "step" in overrides and "output_interval" not in overrides:
-        h = sc.step
-        sc.output_interval = h * max(1, round(1e-3 / h)) if abs(round(1e-3 / h) * h - 1e-3) < 1e-12 else h
+    """Replace experiment settings in place (command line, tests, convergence studies, sweeps), with
+    the checks of the file's [scenario] table."""
+    if not overrides:
+        return
+    keys = ("start_time", "stop_time", "step", "ordering", "output_interval", "bound")
+    for k, v in overrides.items():
+        if k not in keys:
+            raise ScenarioError(str(sc.path), f"override {k}", v, f"cannot be overridden; known: {list(keys)}")
+    vals = {k: overrides.get(k, getattr(sc, k)) for k in keys}
+    if "step" in overrides and "output_interval" not in overrides:
+        h = overrides["step"]
+        vals["output_interval"] = default_output_interval(h) if isinstance(h, (int, float)) and h > 0 else h
+    new = check_experiment(str(sc.path), vals["start_time"], vals["stop_time"], vals["step"], vals["ordering"],
+                           vals["output_interval"], vals["bound"], key="override")
+    sc.start_time, sc.stop_time, sc.step, sc.ordering, sc.output_interval, sc.bound = new
 
 
-def simulate_scenario(sc: Scenario, fmus: dict, progress: bool = True, quiet: bool = False) -> RunResult:
-    """Co-simulate every controller run of a parsed scenario on the given FMU files; write nothing."""
-    from fmpy import read_model_description
+def run(path_or_scenario, out_dir: str | None = None, fmu_cache_dir: str | None = None, progress: bool = True,
+        overrides: dict | None = None, quiet: bool = False, isolate: bool = True, formats=("parquet",),
+        plots: bool = True, compiled: bool = True) -> RunResult:
+    """Check the scenario, build/cached FMUs, co-simulate, report; write out_dir (None: keep in memory).
 
-    mds = {k: read_model_description(p) for k, p in fmus.items()}
-    masters = {}
-    for r in sc.controllers:
-        _check_against_fmus(sc, r, {"plant": mds["plant"], "controller": mds[r.label]})
-    for r in sc.controllers:
-        P = _inst("plant", r.label)
-        rec = [f"{P}.{v}" for v in PLANT_RECORD]
-        rec += [f"{r.label}.{o.variable.name.split('[')[0]}" for o in mds[r.label].outputs]
-        rec += [_to_inst(x, r.label) for x in sc.record]
-        rec = list(dict.fromkeys(rec))
-        try:
-            masters[r.label] = Master(
-                [InstanceSpec(P, fmus["plant"], {**sc.plant_start, **r.plant_start}),
-                 InstanceSpec(r.label, fmus[r.label], dict(r.start))],
-                [(_to_inst(a, r.label), _to_inst(b, r.label)) for a, b in sc.connections],
-                sc.step, sc.stop_time, sc.start_time, sc.ordering, rec,
-                int(round(sc.output_interval / sc.step)), sc.bound, where=f"{sc.path}: controllers.{r.label}")
-        except CosimError as e:
-            raise ScenarioError(sc.path, f"controllers.{r.label}", r.label, str(e)) from None
-    runs, sigs = {}, {}
-    for r in sc.controllers:
-        res = masters[r.label].run(progress=progress, desc=r.label)
-        runs[r.label] = res
-        sigs[r.label] = _signals(res, r.label, r.kind, mds["plant"], {**sc.plant_start, **r.plant_start})
-        if not quiet:
-            print(f"{r.label}: {res.message}", file=sys.stderr)
-    complete = all(res.complete for res in runs.values())
-    summary = {
-        "scenario": os.path.abspath(sc.path), "description": sc.description, "complete": complete,
-        "message": "; ".join(f"{k}: {v.message}" for k, v in runs.items() if not v.complete) or "all runs completed",
-        "step": sc.step, "ordering": sc.ordering, "start_time": sc.start_time, "stop_time": sc.stop_time,
-        "output_interval": sc.output_interval, "fmus": fmus, "controllers": {},
-    }
-    for r in sc.controllers:
-        res = runs[r.label]
-        entry = {"kind": r.kind, "complete": res.complete, "message": res.message, "steps": res.steps,
-                 "wall_seconds": res.wall_seconds, "t_last": float(res.time[-1]) if res.time.size else None,
-                 "metrics": _metrics(sigs[r.label])}
-        if sc.reference:
-            try:
-                entry["reference_metrics"] = _reference_metrics(sc, r)
-            except Exception as e:  # pragma: no cover
-                entry["reference_metrics"] = {"error": str(e)}
-        summary["controllers"][r.label] = entry
-    return RunResult(sc, "", runs, sigs, summary, complete, fmus)
-
-
-def write_outputs(out_dir: str, runs: dict[str, CosimResult], summary: dict) -> None:
-    """results.csv (time, then every run's columns; rows past an early stop are empty) + summary.json."""
-    from ..codegen.reference import _atomic_write
-
-    os.makedirs(out_dir, exist_ok=True)
-    longest = max(runs.values(), key=lambda r: r.time.size)
-    K = longest.time.size
-    cols, blocks = ["time"], [longest.time[:, None]]
-    for res in runs.values():
-        blk = np.full((K, len(res.columns)), np.nan)
-        blk[: res.time.size] = res.data
-        cols += res.columns
-        blocks.append(blk)
-    table = np.hstack(blocks) if K else np.zeros((0, len(cols)))
-
-    def w_csv(fh):
-        fh.write(",".join(cols) + "\n")
-        np.savetxt(fh, table, fmt="%.17g", delimiter=",")
-
-    _atomic_write(os.path.join(out_dir, "results.csv"), w_csv)
-    _atomic_write(os.path.join(out_dir, "summary.json"), lambda fh: json.dump(summary, fh, indent=2, default=float))
-
-
-def summary_table(summary: dict) -> str:
-    def fmt(v):
-        return "-" if v is None else ", ".join(f"{x:.3g}" if x is not None else "-" for x in v)
-
-    lines = [f"{'controller':<14} {'complete':<8} {'max|z1| [30,40]':<22} {'RMS z1 [20,40]':<22} {'peak|tau| [0,0.1]':<20} {'wall s':>7}"]
-    for label, e in summary["controllers"].items():
-        m = e.get("metrics") or {}
-        lines.append(f"{label:<14} {str(e['complete']):<8} {fmt(m.get('max_abs_z1_30_40')):<22} {fmt(m.get('rms_z1_20_40')):<22} "
-                     f"{fmt(m.get('peak_abs_tau_0_0.1')):<20} {e['wall_seconds']:7.2f}")
-        if "reference_metrics" in e and "max_abs_z1_30_40" in (e["reference_metrics"] or {}):
-            rm = e["reference_metrics"]
-            lines.append(f"{'  reference':<14} {'':<8} {fmt(rm.get('max_abs_z1_30_40')):<22} {fmt(rm.get('rms_z1_20_40')):<22} "
-                         f"{fmt(rm.get('peak_abs_tau_0_0.1')):<20}")
-    if not summary["complete"]:
-        lines.append(f"INCOMPLETE: {summary['message']}")
-    return "\n".join(lines)
-
-
-FIGURE_KEYS = ("time", "q", "qd", "xd", "xd_dot", "z1", "tau", "omega", "omega_hat", "W_norm", "eps")
-
-
-def signals_for_figures(result: RunResult) -> dict[str, dict]:
-    """{label: {time (K,), q, qd, xd, xd_dot, z1, tau, omega, omega_hat, W_norm, eps (K, n)}}.
-
-    Keys a controller does not have are left out (comparison: no omega_hat).  eps is the network's
-    approximation error against the plant's true model (codegen/reference.approximation_error).
+    Writes out_dir/results.parquet (or .csv: `formats`), out_dir/summary.json and the report's figures.
+    A run that stops early keeps what it recorded, marked incomplete in the table and in summary.json.
     """
-    return {label: {k: sig[k] for k in FIGURE_KEYS if k in sig} for label, sig in result.signals.items()}
+    from . import results as R
+
+    sc = path_or_scenario if isinstance(path_or_scenario, Scenario) else parse_scenario(path_or_scenario)
+    apply_overrides(sc, overrides)
+    if out_dir is not None:
+        R.check_out_dir(out_dir)
+    log = None if quiet else (lambda s: print(s, file=sys.stderr))
+    sc, fmus, mds = prepare(sc, fmu_cache_dir, log)
+    if out_dir is not None:
+        R.start_run(out_dir, sc)
+    res = simulate(sc, fmus, progress=progress, quiet=quiet, isolate=isolate, compiled=compiled)
+    summary = R.summary(sc, fmus, res)
+    loops = {}
+    from .report import apply_reports
+
+    loops = apply_reports(sc, res, summary, mds, out_dir if plots else None)
+    if out_dir is not None:
+        R.write_outputs(out_dir, res, summary, formats)
+    if not quiet:
+        print(R.summary_table(summary))
+    return RunResult(sc, os.path.abspath(out_dir) if out_dir else "", res, summary, res.complete, fmus, loops)
+
+
+run_scenario = run  # the name earlier releases used

@@ -215,21 +215,23 @@ def _expandable(f: ca.Function) -> bool:
         return False
 
 
-def approximation_error(cl: ClosedLoop, sig: dict) -> np.ndarray:
-    """What the network should output minus what it does, with the plant's true model.
-
-    proposed (eq. 17): target C(x1, x2) alpha + G(x1);  comparison (ref. [6]): M alpha' + C alpha + G.
-    """
+def approximation_error(cl, sig: dict) -> np.ndarray:
+    """What the network should output minus what it does, with the plant's true model (see network_target)."""
     fns = cl.plant.arm_functions
-    n = cl.n
-    pa = cl.p_plant[: fns.n_params]
+    return network_target(fns, cl.p_plant[: fns.n_params], cl.controller.options["kind"], sig) - sig["nn"]
+
+
+def network_target(fns, pa, kind: str, sig: dict, mass_scale: float = 1.0) -> np.ndarray:
+    """The quantity the network is meant to approximate, from the plant's true model:
+    proposed (eq. 17) C(x1, x2) alpha + G(x1);  comparison (ref. [6]) M alpha' + C alpha + G."""
+    n = sig["q"].shape[1]
     q, qd, a, ad = sig["q"], sig["qd"], sig["alpha"], sig["alpha_dot"]
     qs, qds, als, ads = (ca.SX.sym(s, n) for s in ("q", "qd", "a", "ad"))
     target = fns.coriolis(qs, qds, pa) @ als + fns.gravity(qs, pa)
-    if cl.controller.options["kind"] == "comparison":
+    if kind == "comparison":
         target = target + fns.mass_matrix(qs, pa) @ ads
-    f = ca.Function("nn_target", [qs, qds, als, ads], [target])
-    return _eval_map(f, q, qd, a, ad) - sig["nn"]
+    f = ca.Function("nn_target", [qs, qds, als, ads], [mass_scale * target])
+    return _eval_map(f, q, qd, a, ad)
 
 
 def _window(t, a, t0, t1):
@@ -237,30 +239,53 @@ def _window(t, a, t0, t1):
     return a[sel]
 
 
-def summary_metrics(sig: dict, settle_tol: float = 1e-4) -> dict:
-    """The metrics of issue 2: steady-state error, RMS, peak torque, observer error, settling time."""
+def metric_windows(t0: float, t1: float) -> dict:
+    """The paper's metric windows scaled to a horizon [t0, t1]: steady state = the last quarter
+    ([30, 40] s for the paper's 40 s), RMS = the second half ([20, 40] s), peak torque = the first
+    0.1 s (the paper's Fig. 6 inset)."""
+    T = t1 - t0
+    return {"steady_state": [t0 + 0.75 * T, t1], "rms": [t0 + 0.5 * T, t1], "peak": [t0, t0 + min(0.1, T)]}
+
+
+def summary_metrics(sig: dict, settle_tol: float = 1e-4, windows: dict | None = None) -> dict:
+    """Steady-state error, RMS error, peak torque, control effort, observer error, settling time.
+
+    windows: from metric_windows(t0, t_end) of the run's own horizon (default: of the signal's time
+    span); a metric whose window the signal does not reach is None."""
     t = sig["time"]
     z1 = sig["z1"]
     n = z1.shape[1]
     end = float(t[-1])
+    w = windows or metric_windows(float(t[0]), end)
+
+    def over(key, a, f):
+        lo, hi = w[key]
+        if end < hi - 1e-9 * max(1.0, abs(hi)):
+            return None
+        return f(_window(t, a, lo, hi)).tolist()
+
+    tau = sig["tau"]
     out = {
         "t_end": end,
-        "max_abs_z1_30_40": np.max(np.abs(_window(t, z1, 30.0, 40.0)), axis=0).tolist() if end >= 40 - 1e-9 else None,
-        "rms_z1_20_40": np.sqrt(np.mean(_window(t, z1, 20.0, 40.0) ** 2, axis=0)).tolist() if end >= 40 - 1e-9 else None,
-        "peak_abs_tau_0_0.1": np.max(np.abs(_window(t, sig["tau"], 0.0, 0.1)), axis=0).tolist(),
+        "windows": w,
+        "max_abs_z1_ss": over("steady_state", z1, lambda a: np.max(np.abs(a), axis=0)),
+        "rms_z1": over("rms", z1, lambda a: np.sqrt(np.mean(a ** 2, axis=0))),
+        "peak_abs_tau": over("peak", tau, lambda a: np.max(np.abs(a), axis=0)),
+        "effort_tau2": np.trapezoid(tau ** 2, t, axis=0).tolist() if t.size > 1 else None,
         "final_z1": z1[-1].tolist(),
     }
-    if "omega_hat" in sig:
+    if "omega_hat" in sig and "omega" in sig:
         obs = {}
         for tt in (0.5, 1.0):
-            k = int(np.argmin(np.abs(t - tt)))
-            obs[f"{tt:g}"] = np.abs(sig["omega"][k] - sig["omega_hat"][k]).tolist()
+            if t[0] <= tt <= end:
+                k = int(np.argmin(np.abs(t - tt)))
+                obs[f"{tt:g}"] = np.abs(sig["omega"][k] - sig["omega_hat"][k]).tolist()
         out["observer_error_abs"] = obs
     settle = []
     for j in range(n):
         above = np.nonzero(np.abs(z1[:, j]) >= settle_tol)[0]
         if above.size == 0:
-            settle.append(0.0)
+            settle.append(float(t[0]))
         elif above[-1] == t.size - 1:
             settle.append(None)  # never stays below the tolerance
         else:

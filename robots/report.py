@@ -1,19 +1,21 @@
-"""robofmu.cosim.figures: the paper's Figures 3-10 drawn from result signals (reference or co-simulation).
+"""robofmu.robots.report: the paper's report on any result that has the paper's signals.
 
-`runs` maps a label ("proposed", "comparison", ...) to signals: time (K,), q, qd, xd, xd_dot, z1, tau,
-omega, omega_hat, W_norm, eps (each (K, n); missing keys are skipped).  Every PNG is written to a
-temporary name and renamed, so an interrupted run leaves no half-drawn figure.
+A co-simulation graph has a *paper loop* for every controller instance C with inputs q, qd, xd and
+outputs tau, z1 whose q comes from a plant instance P with outputs q, qd, tau_f and tau_bias (both
+are recorded).  For each loop, `loop_signals` assembles the signal dict of the reference
+(robots/reference.closed_loop_signals): time, q, qd, xd, xd_dot, z1, z2, tau, alpha, alpha_dot, S1,
+nn, W_norm, omega_hat, tau_f, tau_bias, omega and, when P is a built-in plant, the network's target
+and approximation error eps.  `paper_figures` draws the paper's Figures 3-10 from such dicts
+(reference or co-simulation).  Figures are made without pyplot (no backend is forced) and written
+to a temporary name and renamed, so an interrupted run leaves no half-drawn figure.
 """
 from __future__ import annotations
 
 import os
-import tempfile
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from ..cosim.plots import decimate, new_figure, save_figure
 
 STYLE = {"proposed": ("tab:blue", "-"), "comparison": ("tab:red", "--"), "model-based": ("tab:green", ":")}
 
@@ -23,17 +25,13 @@ def _style(label, i):
 
 
 def _save(fig, path):
-    d = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=".png")
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=110)
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    return save_figure(fig, path)
+
+
+def _subplots(*args, **kw):
+    fig = new_figure(figsize=kw.pop("figsize", (8, 5)), layout="constrained")
+    axs = fig.subplots(*args, **kw)
+    return fig, axs
 
 
 def paper_figures(runs: dict, out_dir: str) -> list[str]:
@@ -45,7 +43,7 @@ def paper_figures(runs: dict, out_dir: str) -> list[str]:
     num = 3
     # Figures 3, 4: tracking of joint j and its error
     for j in range(n):
-        fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+        fig, (a1, a2) = _subplots(2, 1, figsize=(8, 6), sharex=True)
         a1.plot(first["time"], first["xd"][:, j], "k-", lw=2.5, alpha=0.35, label=f"$x_{{d{j + 1}}}$")
         for i, (lab, s) in enumerate(runs.items()):
             c, ls = _style(lab, i)
@@ -62,7 +60,7 @@ def paper_figures(runs: dict, out_dir: str) -> list[str]:
         paths.append(_save(fig, os.path.join(out_dir, f"fig{num:02d}_tracking_joint{j + 1}.png")))
         num += 1
     # Figure 5: velocities
-    fig, axs = plt.subplots(n, 1, figsize=(8, 2.6 * n), sharex=True)
+    fig, axs = _subplots(n, 1, figsize=(8, 2.6 * n), sharex=True)
     for j, ax in enumerate(np.atleast_1d(axs)):
         if "xd_dot" in first:
             ax.plot(first["time"], first["xd_dot"][:, j], "k-", lw=2.5, alpha=0.35, label="desired")
@@ -76,7 +74,7 @@ def paper_figures(runs: dict, out_dir: str) -> list[str]:
     paths.append(_save(fig, os.path.join(out_dir, f"fig{num:02d}_velocities.png")))
     num += 1
     # Figure 6: control inputs, with the first 0.1 s enlarged
-    fig, axs = plt.subplots(n, 2, figsize=(10, 2.8 * n), gridspec_kw={"width_ratios": [3, 1]})
+    fig, axs = _subplots(n, 2, figsize=(10, 2.8 * n), gridspec_kw={"width_ratios": [3, 1]})
     axs = np.atleast_2d(axs)
     for j in range(n):
         for i, (lab, s) in enumerate(runs.items()):
@@ -93,7 +91,7 @@ def paper_figures(runs: dict, out_dir: str) -> list[str]:
     paths.append(_save(fig, os.path.join(out_dir, f"fig{num:02d}_control_inputs.png")))
     num += 1
     # Figure 7: weight norms
-    fig, ax = plt.subplots(figsize=(8, 4))
+    fig, ax = _subplots(figsize=(8, 4))
     for i, (lab, s) in enumerate(runs.items()):
         if "W_norm" in s:
             c, _ = _style(lab, i)
@@ -107,7 +105,7 @@ def paper_figures(runs: dict, out_dir: str) -> list[str]:
     paths.append(_save(fig, os.path.join(out_dir, f"fig{num:02d}_weight_norms.png")))
     num += 1
     # Figure 8: approximation errors
-    fig, axs = plt.subplots(n, 1, figsize=(8, 2.6 * n), sharex=True)
+    fig, axs = _subplots(n, 1, figsize=(8, 2.6 * n), sharex=True)
     for j, ax in enumerate(np.atleast_1d(axs)):
         for i, (lab, s) in enumerate(runs.items()):
             if "eps" in s:
@@ -122,7 +120,7 @@ def paper_figures(runs: dict, out_dir: str) -> list[str]:
     # Figures 9, 10: observer, true vs estimated
     obs = {lab: s for lab, s in runs.items() if "omega_hat" in s}
     for j in range(n):
-        fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True,
+        fig, (a1, a2) = _subplots(2, 1, figsize=(8, 5.5), sharex=True,
                                      gridspec_kw={"height_ratios": [2, 1]})
         for i, (lab, s) in enumerate(obs.items()):
             a1.plot(s["time"], s["omega"][:, j], "k-", lw=2.5, alpha=0.35, label=f"$\\omega_{j + 1}$ true ({lab})")
@@ -152,3 +150,75 @@ def _robust_limits(v):
     lo, hi = float(np.min(v)), float(np.max(v))
     pad = 0.1 * max(hi - lo, 1e-9)
     return lo - pad, hi + pad
+
+
+# ---------------------------------------------------------------------------------------------
+# paper loops in a co-simulation graph
+
+PLANT_OUTPUTS = ("q", "qd", "tau_f", "tau_bias")
+CONTROLLER_SIGNALS = ("xd", "xd_dot", "z1", "z2", "tau", "alpha", "alpha_dot", "S1", "nn", "W_norm", "omega_hat")
+
+
+def _stem(ref: str) -> tuple[str, str]:
+    inst, var = ref.split(".", 1)
+    return inst, var.split("[", 1)[0]
+
+
+def _names(md, causality: str) -> set:
+    return {v.name.split("[", 1)[0] for v in md.modelVariables if v.causality == causality}
+
+
+def find_loops(connections, mds: dict) -> dict:
+    """{controller instance: {"plant": P, "trajectory": T or None}} for every paper loop of the graph."""
+    loops = {}
+    for a, b in connections:
+        (p, pv), (c, cv) = _stem(a), _stem(b)
+        if cv != "q" or pv != "q" or c in loops:
+            continue
+        mc, mp = mds.get(c), mds.get(p)
+        if mc is None or mp is None:
+            continue
+        if {"tau", "z1"} <= _names(mc, "output") and {"q", "qd", "xd"} <= _names(mc, "input") \
+                and set(PLANT_OUTPUTS) <= _names(mp, "output"):
+            traj = next((_stem(x)[0] for x, y in connections if _stem(y) == (c, "xd")), None)
+            loops[c] = {"plant": p, "trajectory": traj}
+    return loops
+
+
+def loop_signals(res, controller: str, plant: str, trajectory: str | None = None) -> dict | None:
+    """The reference's signal dict of one loop from a CosimResult (None if a needed signal was not
+    recorded).  x_d and x_d' come from the controller's recorded inputs or else from the trajectory
+    instance that feeds them."""
+    sig = {"time": res.time}
+    for key in PLANT_OUTPUTS:
+        if not res.has(plant, key):
+            return None
+        sig[key] = res.get(plant, key)
+    for key in CONTROLLER_SIGNALS:
+        if res.has(controller, key):
+            sig[key] = res.get(controller, key)
+        elif key in ("xd", "xd_dot") and trajectory and res.has(trajectory, key):
+            sig[key] = res.get(trajectory, key)
+    if "z1" not in sig or "tau" not in sig:
+        return None
+    if "nn" in sig:
+        # eq. (19) made exact: M x2' = tau - W^T S + omega  =>  omega = W^T S - J^T f - (C qd + G)
+        sig["omega"] = sig["nn"] - sig["tau_f"] - sig["tau_bias"]
+    return sig
+
+
+def add_network_target(sig: dict, plant_build: dict, plant_start: dict, kind: str) -> None:
+    """sig["nn_target"], sig["eps"] for a built-in plant (its arm and start values): what the network is
+    meant to approximate, with the plant's true model, and the network's error against it."""
+    from .config import config_from_dict
+    from .reference import network_target
+
+    if "nn" not in sig or "alpha" not in sig or kind not in ("proposed", "comparison"):
+        return
+    blk = config_from_dict(plant_build, where="build").make_block("plant")
+    params = {k: v for k, v in plant_start.items() if k in blk.pslices()}
+    p = blk.params_with(**params)
+    fns = blk.arm_functions
+    scale = float(p[blk.pslices()["mass_scale"]][0]) if "mass_scale" in blk.pslices() else 1.0
+    sig["nn_target"] = network_target(fns, p[: fns.n_params], kind, sig, scale)
+    sig["eps"] = sig["nn_target"] - sig["nn"]

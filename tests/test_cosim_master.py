@@ -1,6 +1,7 @@
-"""Co-simulation master and scenario files: validation, failure handling, convergence of both orderings.
+"""Co-simulation of FMU graphs: scenario validation, failure handling, accuracy and convergence against the
+monolithic reference, the compiled loop against the Python loop.
 
-FMUs are built once per session into a temporary cache (ROBOFMU_CACHE), about 5 s.
+The paper's FMUs are built once per session into a temporary cache (about 5 s).
 """
 from __future__ import annotations
 
@@ -12,34 +13,30 @@ import numpy as np
 import pytest
 
 from robofmu.codegen.errors import RobofmuError
-from robofmu.cosim.scenario import ScenarioError, parse_scenario, run_scenario
+from robofmu.cosim.scenario import ScenarioError, parse_scenario, run
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 SCEN = os.path.join(os.path.dirname(HERE), "scenarios")
+PAPER = os.path.join(SCEN, "paper.toml")
 
 
 @pytest.fixture(scope="session")
 def cache(tmp_path_factory):
     d = str(tmp_path_factory.mktemp("fmucache"))
-    from robofmu.cosim.fmucache import fmu_for
+    from robofmu.cosim.scenario import resolve_fmus
 
-    for role in ("plant", "proposed", "comparison"):
-        fmu_for({}, role, d)
+    resolve_fmus(parse_scenario(PAPER), d)
     return d
 
 
 @pytest.fixture(scope="session")
 def reference_2s():
-    """CVODES monolithic reference, paper setup, 2 s (both controllers)."""
-    from robofmu.codegen.config import BuildConfig
-    from robofmu.codegen.reference import closed_loop, closed_loop_signals, simulate_cvodes
+    """CVODES monolithic reference of the paper's loop, 2 s."""
+    from robofmu.robots.config import BuildConfig
+    from robofmu.robots.reference import closed_loop_signals, paper_loop, simulate_cvodes
 
-    cfg = BuildConfig()
-    out = {}
-    for kind in ("proposed",):
-        cl = closed_loop(cfg.plant_block(), cfg.controller_block(kind))
-        out[kind] = closed_loop_signals(cl, simulate_cvodes(cl, 2.0, 1e-3))
-    return out
+    cl = paper_loop(BuildConfig(), "proposed")
+    return {"proposed": closed_loop_signals(cl, simulate_cvodes(cl, 2.0, 1e-3))}
 
 
 def write(tmp_path, text, name="s.toml"):
@@ -48,39 +45,59 @@ def write(tmp_path, text, name="s.toml"):
     return str(p)
 
 
-BASE = """
+LOOP = """
 [scenario]
-stop_time = 1.0
+stop_time = {T}
 step = 1e-3
+connections = ["trajectory.xd -> ctrl.xd", "trajectory.xd_dot -> ctrl.xd_dot", "trajectory.xd_ddot -> ctrl.xd_ddot",
+               "plant.q -> ctrl.q", "plant.qd -> ctrl.qd", "ctrl.tau -> plant.tau", "disturbance.f -> plant.f"]
 {extra}
-[controllers.proposed]
+[instances.trajectory]
+model = "trajectory"
+[instances.disturbance]
+model = "disturbance"
+[instances.plant]
+model = "plant"
+[instances.ctrl]
+model = "proposed"
 {ctrl}
 """
 
 
-def scen(tmp_path, extra="", ctrl="", tail=""):
-    return write(tmp_path, BASE.format(extra=extra, ctrl=ctrl) + tail)
+def loop(tmp_path, extra="", ctrl="", T=1.0, name="s.toml"):
+    return write(tmp_path, LOOP.format(extra=extra, ctrl=ctrl, T=T), name)
 
 
 # ---------------------------------------------------------------------------------------------
 # validation: every bad input fails before simulating, naming file, key and value
 
-
-
-
+MIN = '[instances.a]\nmodel = "trajectory"\n'
 BAD_PARSE = [
-    ('[scenario]\nstop_time = 1.0\nstep = 1e-3\nstpe = 2e-3\n[controllers.proposed]\n', "scenario.stpe", "0.002"),
-    ('[scenario]\nstop_time = 1.0\nstep = 0.0\n[controllers.proposed]\n', "scenario.step", "0.0"),
-    ('[scenario]\nstop_time = 1.0\nstep = -1e-3\n[controllers.proposed]\n', "scenario.step", "-0.001"),
-    ('[scenario]\nstop_time = -2.0\nstep = 1e-3\n[controllers.proposed]\n', "scenario.stop_time", "-2.0"),
-    ('[scenario]\nstop_time = 1.0\nstep = 3e-1\n[controllers.proposed]\n', "scenario.step", "0.3"),
-    ('[scenario]\nstop_time = 1.0\nstep = 1e-3\nordering = "sideways"\n[controllers.proposed]\n', "scenario.ordering", "sideways"),
-    ('[scenario]\nstop_time = 1.0\nstep = 1e-3\n[plant]\nfmu = "missing_plant.fmu"\n[controllers.proposed]\n', "plant.fmu", "missing_plant.fmu"),
-    ('[scenario]\nstop_time = 1.0\nstep = 1e-3\n[controllers.proposed]\nkind = "pid"\n', "controllers.proposed.kind", "pid"),
-    ('[scenario]\nstop_time = 1.0\nstep = 1e-3\n[controllers.proposed]\ngain = 3\n', "controllers.proposed.gain", "3"),
-    ('[scenario]\nstop_time = 1.0\nstep = 1e-3\n[build.controller]\nK9 = 3\n[controllers.proposed]\n', "build", "K9"),
-    ('[scenario]\nstop_time = 1.0\nstep = 1e-3\nconnections = [["robot.q", "controller.q"]]\n[controllers.proposed]\n', "scenario.connections", "robot.q"),
-    ('[scenario]\nstop_time = 1.0\nstep = 1e-3\n[plant.start]\nq0 = "high"\n[controllers.proposed]\n', "plant.start.q0", "high"),
+    ('[scenario]\nstop_time = 1.0\nstep = 1e-3\nstpe = 2e-3\n' + MIN, "scenario.stpe", "0.002"),
+    ('[scenario]\nstop_time = 1.0\nstep = 0.0\n' + MIN, "scenario.step", "0.0"),
+    ('[scenario]\nstop_time = 1.0\nstep = -1e-3\n' + MIN, "scenario.step", "-0.001"),
+    ('[scenario]\nstop_time = -2.0\nstep = 1e-3\n' + MIN, "scenario.stop_time", "-2.0"),
+    ('[scenario]\nstop_time = 1.0\nstep = 3e-1\n' + MIN, "scenario.step", "0.3"),
+    ('[scenario]\nstop_time = 1.0\nstep = 5e-324\n' + MIN, "scenario.step", "5e-324"),
+    ('[scenario]\nstop_time = 1.0\nstep = 1e-300\n' + MIN, "scenario.step", "1e-300"),
+    ('[scenario]\nstop_time = 1.0\nstep = 1e-12\noutput_interval = 1e-12\n' + MIN, "scenario.step", "1e-12"),
+    ('[scenario]\nstop_time = 1.0\nstep = 1e-3\nordering = "sideways"\n' + MIN, "scenario.ordering", "sideways"),
+    ('[scenario]\nstop_time = 1.0\nstep = 1e-3\nreport = "paperr"\n' + MIN, "scenario.report", "paperr"),
+    ('[scenario]\nstop_time = 1.0\nstep = 1e-3\n[instances.p]\nfmu = "missing.fmu"\n', "instances.p.fmu", "missing.fmu"),
+    ('[scenario]\nstop_time = 1.0\nstep = 1e-3\n[instances.p]\nmodel = "pid"\n', "instances.p.model", "pid"),
+    ('[scenario]\nstop_time = 1.0\nstep = 1e-3\n[instances.p]\nmodel = "nothere.py"\n', "instances.p.model", "nothere.py"),
+    ('[scenario]\nstop_time = 1.0\nstep = 1e-3\n[instances.p]\nmodel = "plant"\ngain = 3\n', "instances.p.gain", "3"),
+    ('[scenario]\nstop_time = 1.0\nstep = 1e-3\n[instances.p]\nmodel = "plant"\nfmu = "x.fmu"\n', "instances.p", "model"),
+    ('[scenario]\nstop_time = 1.0\nstep = 1e-3\n[build.controller]\nK9 = 3\n[instances.p]\nmodel = "proposed"\n',
+     "build", "K9"),
+    ('[scenario]\nstop_time = 1.0\nstep = 1e-3\nconnections = ["robot.q -> a.q"]\n' + MIN, "scenario.connections", "robot"),
+    ('[scenario]\nstop_time = 1.0\nstep = 1e-3\nconnections = ["a.q => b.q"]\n' + MIN, "scenario.connections", "=>"),
+    ('[scenario]\nstop_time = 1.0\nstep = 1e-3\n[instances.p]\nmodel = "plant"\nstart = { q0 = "high" }\n',
+     "instances.p.start.q0", "high"),
+    ('[scenario]\nstop_time = 1.0\nstep = 1e-3\n[instances.p]\nmodel = "plant"\nbuild = { arm = { preset = "x" } }\n',
+     "instances.p.build", "x"),
+    ('[scenario]\nstop_time = 1.0\nstep = 1e-3\n', "instances", "{}"),
+    ('[scenario]\nstep = 1e-3\n' + MIN, "scenario.stop_time", "None"),
 ]
 
 
@@ -95,36 +112,60 @@ def test_bad_scenario_fails_before_anything(tmp_path, text, key, value):
 
 
 BAD_FMU = [
-    ('connections = [["plant.qq", "controller.q"], ["plant.qd", "controller.qd"], ["controller.tau", "plant.tau"]]',
-     "", "scenario.connections", "qq"),
-    ('connections = [["plant.q", "controller.q"], ["plant.qd", "controller.qd"], ["controller.tau", "plant.q"]]',
-     "", "scenario.connections", "causality"),
-    ('connections = [["controller.q", "plant.tau"], ["plant.qd", "controller.qd"]]', "", "scenario.connections", "controller.q"),
-    ('connections = [["plant.q", "controller.q"], ["plant.qd", "controller.qd"]]', "", "scenario.connections",
-     "plant.tau[1] is neither connected nor given a start value"),
-    ('', "start = { K7 = 1.0 }", "controllers.proposed.start.K7", "1.0"),
-    ('', "start = { z1 = 1.0 }", "controllers.proposed.start.z1", "causality"),
+    ('connections = ["plant.qq -> ctrl.q"]', "", "scenario.connections", "qq"),
+    ('connections = ["plant.q -> ctrl.q", "ctrl.tau -> plant.q"]', "", "scenario.connections", "causality"),
+    ('connections = ["ctrl.q -> plant.tau"]', "", "scenario.connections", "ctrl.q"),
+    ('connections = ["plant.q -> ctrl.q", "plant.qd -> ctrl.q"]', "", "scenario.connections", "already has a source"),
+    ('connections = ["plant.q -> ctrl.tau"]', "", "scenario.connections", "must be an input"),
+    ('connections = ["plant.p_ee -> ctrl.f"]', "", "scenario.connections", "no variable"),
+    ('connections = ["plant.tau_f[1] -> ctrl.q"]', "", "scenario.connections", "sizes differ"),
+    ('', "start = { K7 = 1.0 }", "instances.ctrl.start.K7", "1.0"),
+    ('', "start = { z1 = 1.0 }", "instances.ctrl.start.z1", "causality"),
+    ('', "start = { K1 = [1.0, 2.0, 3.0] }", "instances.ctrl.start.K1", "needs 2 values"),
     ('record = ["plant.nothing"]', "", "scenario.record", "plant.nothing"),
 ]
 
 
 @pytest.mark.parametrize("extra, ctrl, key, value", BAD_FMU)
 def test_bad_connections_fail_before_simulating(tmp_path, cache, extra, ctrl, key, value):
-    p = scen(tmp_path, extra, ctrl)
+    text = LOOP.format(extra="", ctrl=ctrl, T=1.0)
+    if extra.startswith("connections"):
+        i = text.index("connections")
+        text = text[:i] + extra + "\n" + text[text.index("]\n", i) + 2:]
+    else:
+        text = text.replace("step = 1e-3\n", "step = 1e-3\n" + extra + "\n")
+    p = write(tmp_path, text)
     out = tmp_path / "out"
     with pytest.raises(ScenarioError) as ei:
-        run_scenario(p, str(out), fmu_cache_dir=cache, progress=False, quiet=True)
+        run(p, str(out), fmu_cache_dir=cache, progress=False, quiet=True)
     msg = str(ei.value)
     assert p in msg and key in msg and value in msg, msg
-    assert not out.exists()  # nothing simulated, nothing written
+    assert not (out / "results.parquet").exists()  # nothing simulated, nothing written
 
 
-def test_unconnected_input_with_start_value_is_fine(tmp_path, cache):
-    p = scen(tmp_path, 'stop_time = 0.05\nconnections = [["plant.q", "controller.q"], ["plant.qd", "controller.qd"]]',
-             tail="[plant.start]\ntau = [0.0, 0.0]\n")
-    p = write(tmp_path, open(p).read().replace("stop_time = 1.0\n", ""), "s2.toml")
-    r = run_scenario(p, str(tmp_path / "o"), fmu_cache_dir=cache, progress=False, quiet=True)
+def test_unconnected_input_keeps_the_fmus_own_start(tmp_path, cache):
+    """The controller's xd inputs are left unconnected: x_d = 0 (the FMU's declared start), so the arm is
+    driven from q0 = (0.1, 0.2) to 0."""
+    p = loop(tmp_path, ctrl="", T=3.0)
+    text = open(p).read().replace('"trajectory.xd -> ctrl.xd", "trajectory.xd_dot -> ctrl.xd_dot", '
+                                  '"trajectory.xd_ddot -> ctrl.xd_ddot",\n               ', "")
+    p = write(tmp_path, text, "s2.toml")
+    r = run(p, None, fmu_cache_dir=cache, progress=False, quiet=True, isolate=False)
     assert r.complete
+    q = r.result.get("plant", "q")
+    assert np.allclose(q[0], [0.1, 0.2]) and np.max(np.abs(q[-1])) < 1e-3
+
+
+def test_scenario_base_overrides_and_relative_paths(tmp_path):
+    base = loop(tmp_path, name="base.toml")
+    var = write(tmp_path, f'[scenario]\nbase = "{os.path.basename(base)}"\nstop_time = 0.5\n'
+                          '[instances.plant.start]\nq0 = [0.3, 0.0]\n', "var.toml")
+    sc = parse_scenario(var)
+    assert sc.stop_time == 0.5 and sc.step == 1e-3 and len(sc.connections) == 7
+    assert sc.instances["plant"].start == {"q0": [0.3, 0.0]} and sc.instances["ctrl"].model == "proposed"
+    loopy = write(tmp_path, '[scenario]\nbase = "loopy.toml"\n', "loopy.toml")
+    with pytest.raises(ScenarioError, match="loops back"):
+        parse_scenario(loopy)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -133,30 +174,45 @@ def test_unconnected_input_with_start_value_is_fine(tmp_path, cache):
 
 def test_blow_up_stops_run_and_writes_partial_results(tmp_path, cache):
     # K2 = 300 makes the explicit coupling unstable at h = 1 ms: it grows ~8x per step
-    p = scen(tmp_path, "", "start = { K2 = [300, 300] }")
+    p = loop(tmp_path, ctrl="start = { K2 = [300, 300] }")
     out = tmp_path / "out"
-    r = run_scenario(p, str(out), fmu_cache_dir=cache, progress=False, quiet=True)
+    r = run(p, str(out), fmu_cache_dir=cache, progress=False, quiet=True, formats=("parquet", "csv"))
     assert not r.complete
     s = json.loads((out / "summary.json").read_text())
-    assert s["complete"] is False
-    e = s["controllers"]["proposed"]
-    assert e["complete"] is False
-    msg = e["message"]
-    assert ("blew up" in msg or "fmi2Discard" in msg or "fmi2Error" in msg) and "t = " in msg
-    assert ("plant_proposed" in msg or "proposed" in msg)
-    assert 0 < e["t_last"] < 1.0
-    rows = (out / "results.csv").read_text().splitlines()
-    assert rows[0].startswith("time,plant_proposed.q[1]")
-    assert 2 <= len(rows) - 1 < 1001
+    assert s["complete"] is False and s["status"] == "incomplete"
+    msg = s["message"]
+    assert ("blew up" in msg or "Discard" in msg or "Error" in msg) and "t = " in msg, msg
+    assert 0 < s["t_last"] < 1.0
+    lines = (out / "results.csv").read_text().splitlines()
+    assert lines[0].startswith("# status: incomplete")
+    assert lines[1].startswith("time [s],") and "plant.q[1] [rad]" in lines[1]
+    assert 2 <= len(lines) - 2 < 1001
+    from robofmu.cosim.results import read_results
+
+    t = read_results(str(out / "results.parquet"))
+    assert t["_status"] == "incomplete" and t["time"].size == len(lines) - 2
+    assert t["_units"]["plant.q[1]"] == "rad"
 
 
 def test_discard_status_is_caught(tmp_path, cache):
     """A bound so large that only non-finite values (the FMU's fmi2Discard or a NaN output) stop the run."""
-    p = scen(tmp_path, "bound = 1e300", "start = { K2 = [1e4, 1e4] }")
-    r = run_scenario(p, str(tmp_path / "out"), fmu_cache_dir=cache, progress=False, quiet=True)
-    msg = r.summary["controllers"]["proposed"]["message"]
+    p = loop(tmp_path, extra="bound = 1e300", ctrl="start = { K2 = [1e4, 1e4] }")
+    r = run(p, None, fmu_cache_dir=cache, progress=False, quiet=True)
+    msg = r.summary["message"]
     assert not r.complete
-    assert ("fmi2Discard" in msg or "non-finite" in msg) and "plant_proposed" in msg and "t = " in msg, msg
+    assert ("Discard" in msg or "non-finite" in msg) and "plant" in msg and "t = " in msg, msg
+
+
+def test_previous_results_never_pass_for_a_new_run(tmp_path, cache):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "results.parquet").write_text("stale")
+    (out / "fig03_tracking_joint1.png").write_text("stale")
+    from robofmu.cosim.results import start_run
+
+    start_run(str(out), parse_scenario(loop(tmp_path)))
+    assert not (out / "results.parquet").exists() and not (out / "fig03_tracking_joint1.png").exists()
+    assert json.loads((out / "summary.json").read_text())["status"] == "running"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -164,11 +220,10 @@ def test_discard_status_is_caught(tmp_path, cache):
 
 
 def _errors(tmp_path, cache, ref, ordering, h, T=2.0):
-    r = run_scenario(os.path.join(SCEN, "paper.toml"), str(tmp_path / f"{ordering}_{h:g}"), fmu_cache_dir=cache,
-                     progress=False, quiet=True, overrides={"stop_time": T, "step": h, "ordering": ordering})
-    # the comparison run is not needed here; proposed only
-    sig = r.signals["proposed"]
-    assert r.runs["proposed"].complete, r.runs["proposed"].message
+    r = run(PAPER, None, fmu_cache_dir=cache, progress=False, quiet=True, isolate=False,
+            overrides={"stop_time": T, "step": h, "ordering": ordering, "output_interval": 1e-3 if h <= 1e-3 else h})
+    sig = r.loops["proposed"]
+    assert r.complete, r.result.message
     idx = np.rint(sig["time"] / 1e-3).astype(int)
     late = sig["time"] >= 0.5
     return (float(np.abs(sig["q"] - ref["q"][idx]).max()), float(np.abs(sig["tau"] - ref["tau"][idx])[late].max()))
@@ -194,34 +249,48 @@ def test_orderings_converge(tmp_path, cache, reference_2s, ordering, h):
 # the compiled inner loop (cosim/c/stepper.c) against the Python reference loop
 
 
+def _paper_master(cache, ordering, h, t_end, compiled, record=None, record_every=3):
+    from robofmu.cosim.scenario import make_master, prepare
+
+    sc, fmus, _ = prepare(PAPER, cache, overrides={"stop_time": t_end, "step": h, "ordering": ordering,
+                                                   "output_interval": h * record_every})
+    return make_master(sc, fmus, record=record, compiled=compiled)
+
+
 @pytest.mark.parametrize("ordering, h, t_end", [("gauss-seidel", 1e-3, 2.0), ("jacobi", 2e-4, 1.0),
                                                 ("gauss-seidel-pc", 2e-4, 1.0)])
-def test_compiled_loop_is_bit_identical_to_python_loop(ordering, h, t_end):
+def test_compiled_loop_is_bit_identical_to_python_loop(cache, ordering, h, t_end):
     from robofmu.cosim import cstep
-    from robofmu.cosim.fmucache import fmu_for
-    from robofmu.cosim.master import InstanceSpec, Master
 
     assert cstep.load() is not None  # gcc is a requirement of robofmu; the C loop must build
-    pl, pc = fmu_for({}, "plant"), fmu_for({}, "proposed")
-    conns = [("plant.q", "ctrl.q"), ("plant.qd", "ctrl.qd"), ("ctrl.tau", "plant.tau")]
-    rec = ["plant.q", "plant.qd", "ctrl.tau", "ctrl.omega_hat", "ctrl.W_norm"]
-    runs = [Master([InstanceSpec("plant", pl), InstanceSpec("ctrl", pc)], conns, h, t_end, ordering=ordering,
-                   record=rec, record_every=3, compiled=c).run() for c in (False, True)]
-    a, b = runs
+    a, b = (_paper_master(cache, ordering, h, t_end, c).run() for c in (False, True))
     assert a.complete and b.complete and a.steps == b.steps
     assert np.array_equal(a.time, b.time) and np.array_equal(a.data, b.data)
-    assert a.data.shape[0] == int(round(t_end / h)) // 3 + 1 + (1 if int(round(t_end / h)) % 3 else 0)
+    K = int(round(t_end / h))
+    assert a.data.shape[0] == K // 3 + 1 + (1 if K % 3 else 0)
 
 
-def test_compiled_loop_reports_a_blow_up_like_the_python_loop():
-    from robofmu.cosim.fmucache import fmu_for
-    from robofmu.cosim.master import InstanceSpec, Master
-
-    pl, pc = fmu_for({}, "plant"), fmu_for({}, "proposed")
-    conns = [("plant.q", "ctrl.q"), ("plant.qd", "ctrl.qd"), ("ctrl.tau", "plant.tau")]
-    # Jacobi at 1 ms is beyond its stability limit (docs/cosim.md): it blows up within 0.05 s
-    a, b = (Master([InstanceSpec("plant", pl), InstanceSpec("ctrl", pc)], conns, 1e-3, 0.2, ordering="jacobi",
-                   record=["plant.q", "ctrl.tau"], compiled=c).run() for c in (False, True))
+def test_compiled_loop_reports_a_blow_up_like_the_python_loop(cache):
+    # Jacobi at 1 ms is beyond its stability limit (docs/cosim.md): it blows up within 0.2 s
+    a, b = (_paper_master(cache, "jacobi", 1e-3, 0.2, c, record=["plant_proposed.q", "proposed.tau"], record_every=1).run()
+            for c in (False, True))
     assert not a.complete and not b.complete
     assert a.message == b.message and "blew up" in a.message
     assert a.steps == b.steps and np.array_equal(a.data, b.data, equal_nan=True)
+
+
+def test_isolated_run_equals_in_process_run(tmp_path, cache):
+    p = loop(tmp_path, T=0.3)
+    a = run(p, None, fmu_cache_dir=cache, progress=False, quiet=True, isolate=True)
+    b = run(p, None, fmu_cache_dir=cache, progress=False, quiet=True, isolate=False)
+    assert a.complete and b.complete
+    assert a.result.columns == b.result.columns and np.array_equal(a.result.data, b.result.data)
+
+
+def test_bad_out_dir_fails_before_simulating(tmp_path, cache):
+    from robofmu.cosim.results import OutputError
+
+    f = tmp_path / "afile"
+    f.write_text("x")
+    with pytest.raises(OutputError, match="not a folder"):
+        run(loop(tmp_path), str(f), fmu_cache_dir=cache, progress=False, quiet=True)

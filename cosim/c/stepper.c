@@ -9,22 +9,23 @@
 #include <math.h>
 #include <stddef.h>
 
-typedef int (*rf_get_t)(void *, const unsigned int *, size_t, double *);
-typedef int (*rf_set_t)(void *, const unsigned int *, size_t, const double *);
+typedef int (*rf_get_t)(void *, const unsigned int *, size_t, void *);
+typedef int (*rf_set_t)(void *, const unsigned int *, size_t, const void *);
 typedef int (*rf_step_t)(void *, double, double, int);
 typedef int (*rf_getstate_t)(void *, void **);
 typedef int (*rf_setstate_t)(void *, void *);
 
 typedef struct {
-    rf_get_t get;
+    rf_get_t get; /* fmi2GetReal, or fmi2GetInteger for kind 1 (Integer and Boolean are int in FMI 2) */
     void *src;
     rf_set_t set;
     void *dst;
     const unsigned int *svr;
     const unsigned int *dvr;
     size_t n;
-    double *buf;
-    double *save; /* predictor-corrector: the inputs u_k of this link */
+    void *buf;    /* double[n] (kind 0) or int[n] (kind 1) */
+    double *save; /* predictor-corrector: the inputs u_k of this link (kind 0 only) */
+    int kind;     /* 0: Real, 1: Integer/Boolean (not bound-checked, not averaged) */
 } rf_link;
 
 typedef struct {
@@ -41,7 +42,8 @@ typedef struct {
     const unsigned int *vr;
     size_t n;
     size_t col; /* first column in the record table */
-    double *buf;
+    void *buf;  /* double[n] (kind 0) or int[n] (kind 1) */
+    int kind;
 } rf_rec;
 
 enum { RF_OK = 0, RF_GET = 1, RF_SET = 2, RF_LINK_BOUND = 3, RF_REC_GET = 4, RF_REC_BOUND = 5, RF_STEP = 6,
@@ -77,9 +79,15 @@ static int record(const rf_rec *recs, int nrecs, double *data, double *times, si
             return 1;
         }
         double *dst = data + (size_t)row * ncols + R->col;
-        for (size_t i = 0; i < R->n; ++i) dst[i] = R->buf[i];
+        if (R->kind == 1) {
+            const int *b = (const int *)R->buf;
+            for (size_t i = 0; i < R->n; ++i) dst[i] = (double)b[i];
+            continue;
+        }
+        const double *b = (const double *)R->buf;
+        for (size_t i = 0; i < R->n; ++i) dst[i] = b[i];
         int e;
-        if (over(R->buf, R->n, bound, &e)) {
+        if (over(b, R->n, bound, &e)) {
             times[row] = t;
             out->kind = RF_REC_BOUND, out->index = r, out->element = e;
             return 1;
@@ -100,10 +108,11 @@ static int step_all(const rf_stepper *st, int n, double t, double h, rf_outcome 
     return 0;
 }
 
-/* Gauss-Seidel exchange without bound checks (the predictor's look-ahead). */
+/* Gauss-Seidel exchange of the Real links without bound checks (the predictor's look-ahead). */
 static int exchange(const rf_link *links, int nlinks, rf_outcome *out) {
     for (int j = 0; j < nlinks; ++j) {
         const rf_link *L = &links[j];
+        if (L->kind != 0) continue;
         int st = L->get(L->src, L->svr, L->n, L->buf);
         if (st > 1) {
             out->kind = RF_GET, out->index = j, out->status = st;
@@ -148,7 +157,7 @@ __attribute__((visibility("default"))) void rf_run(int ordering, double t0, doub
                 }
             }
             int e;
-            if (over(L->buf, L->n, bound, &e)) {
+            if (L->kind == 0 && over((const double *)L->buf, L->n, bound, &e)) {
                 out->kind = RF_LINK_BOUND, out->index = j, out->element = e;
                 return;
             }
@@ -174,7 +183,8 @@ __attribute__((visibility("default"))) void rf_run(int ordering, double t0, doub
         }
         if (ordering == RF_GAUSS_SEIDEL_PC) {
             for (int j = 0; j < nlinks; ++j)
-                for (size_t i = 0; i < links[j].n; ++i) links[j].save[i] = links[j].buf[i];
+                if (links[j].kind == 0)
+                    for (size_t i = 0; i < links[j].n; ++i) links[j].save[i] = ((const double *)links[j].buf)[i];
             for (int i = 0; i < nsteppers; ++i) {
                 int st = steppers[i].getstate(steppers[i].comp, steppers[i].state);
                 if (st > 1) {
@@ -192,7 +202,9 @@ __attribute__((visibility("default"))) void rf_run(int ordering, double t0, doub
             }
             for (int j = 0; j < nlinks; ++j) {
                 const rf_link *L = &links[j];
-                for (size_t i = 0; i < L->n; ++i) L->buf[i] = 0.5 * (L->save[i] + L->buf[i]);
+                if (L->kind != 0) continue;
+                double *b = (double *)L->buf;
+                for (size_t i = 0; i < L->n; ++i) b[i] = 0.5 * (L->save[i] + b[i]);
                 int st = L->set(L->dst, L->dvr, L->n, L->buf);
                 if (st > 1) {
                     out->kind = RF_SET, out->index = j, out->status = st;

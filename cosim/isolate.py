@@ -1,0 +1,105 @@
+"""robofmu.cosim.isolate: run a Master in a child process, so an FMU that crashes cannot take the host down.
+
+The child is forked after the Master has resolved everything (FMUs extracted, value references,
+buffers), so it starts at once.  It records into arrays in shared memory (an anonymous shared mmap
+made before the fork), with the number of finished rows beside them, and sends the run's outcome
+back through a pipe.  If the child dies (a segmentation fault or abort in an FMU's own code, or a
+kill), the parent still has every row recorded up to then and reports them as an incomplete run
+whose message names the signal and the last time reached.  Ctrl-C reaches both processes; the child
+stops at the next chunk of steps and reports its partial result, the parent waits for it.
+"""
+from __future__ import annotations
+
+import mmap
+import multiprocessing as mp
+import os
+import signal
+import sys
+
+import numpy as np
+
+from .master import CosimResult, Master
+
+
+class _Sink:
+    def __init__(self, nrec: int, ncols: int):
+        n_data = nrec * max(ncols, 1)
+        size = 8 * (n_data + nrec + 1)
+        self.mem = mmap.mmap(-1, size)  # MAP_SHARED | MAP_ANONYMOUS: shared with a forked child
+        buf = np.frombuffer(self.mem, dtype=np.float64)
+        self.data = buf[:n_data].reshape(nrec, max(ncols, 1))[:, :ncols]
+        self.data[:] = np.nan
+        self.times = buf[n_data:n_data + nrec]
+        self.times[:] = np.nan
+        self.rows = np.frombuffer(self.mem, dtype=np.int64, count=1, offset=8 * (n_data + nrec))
+        self.rows[0] = 0
+
+
+def _child(master: Master, sink: _Sink, conn, progress: bool):
+    try:
+        res = master.run(progress=progress, desc=os.path.basename(master.where), sink=sink)
+        conn.send(("ok", res.complete, res.message, res.steps, res.wall_seconds, res.interrupted))
+    except BaseException as e:  # a bug of ours: report it rather than die silently
+        conn.send(("error", False, f"{type(e).__name__}: {e}", 0, 0.0, False))
+    finally:
+        conn.close()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)  # no atexit handlers, no second teardown of inherited state
+
+
+def run_isolated(master: Master, progress: bool = False) -> CosimResult:
+    """master.run() in a forked child; the same CosimResult, also when the child crashes."""
+    if not sys.platform.startswith("linux"):  # pragma: no cover - fork is the mechanism
+        return master.run(progress=progress)
+    nrec = master.K // master.record_every + 1 + (1 if master.K % master.record_every else 0)
+    sink = _Sink(nrec, len(master.columns))
+    ctx = mp.get_context("fork")
+    parent, child = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_child, args=(master, sink, child, progress), daemon=True)
+    interrupted = False
+    old = signal.getsignal(signal.SIGINT)
+
+    def on_sigint(signum, frame):  # the child gets the same signal and stops at its next chunk
+        nonlocal interrupted
+        interrupted = True
+
+    signal.signal(signal.SIGINT, on_sigint)
+    try:
+        proc.start()
+        child.close()
+        msg = None
+        while msg is None:
+            try:
+                if parent.poll(0.2):
+                    msg = parent.recv()
+                elif not proc.is_alive():
+                    break
+            except EOFError:
+                break
+        proc.join()
+    finally:
+        signal.signal(signal.SIGINT, old)
+        for c in master._cleanups:
+            c()
+    rows = int(sink.rows[0])
+    times, data = sink.times[:rows].copy(), sink.data[:rows].copy()
+    if msg is not None and msg[0] == "ok":
+        _, complete, message, steps, wall, child_int = msg
+        res = CosimResult(times, data, list(master.columns), complete, message, steps, wall, master.h,
+                          master.ordering, dict(master.units), child_int or interrupted)
+        if interrupted and complete:
+            res.interrupted = True
+        return res
+    if msg is not None:
+        raise RuntimeError(f"co-simulation process failed: {msg[2]}")
+    code = proc.exitcode
+    how = f"signal {signal.Signals(-code).name}" if code is not None and code < 0 else f"exit code {code}"
+    t_last = f"{times[-1]:.10g} s" if rows else "the start"
+    message = (f"the co-simulation process died ({how}) after t = {t_last}: an FMU crashed in its own code "
+               f"(partial results kept)")
+    if interrupted:
+        message = f"interrupted (Ctrl-C) after t = {t_last}"
+    steps = int(round((times[-1] - master.t0) / master.h)) if rows else 0
+    return CosimResult(times, data, list(master.columns), False, message, steps, 0.0, master.h, master.ordering,
+                       dict(master.units), interrupted)

@@ -1,0 +1,93 @@
+"""robofmu.cosim.plots: generic plots of any co-simulation result, one figure per instance.
+
+Every recorded variable of an instance gets a panel (a vector's elements share one), with its unit on
+the axis and the instance in the title; data are decimated to at most `max_points` samples per curve
+(min/max per bucket, so peaks survive).  Figures are matplotlib `Figure` objects made without pyplot,
+so nothing here selects or changes a backend; PNGs are written to a temporary name and renamed.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+
+import numpy as np
+
+
+def new_figure(**kw):
+    from matplotlib.figure import Figure
+
+    return Figure(**kw)
+
+
+def save_figure(fig, path: str, dpi: int = 110) -> str:
+    d = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=".png")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=dpi)
+        m = os.umask(0)
+        os.umask(m)
+        os.chmod(tmp, 0o666 & ~m)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def decimate(t: np.ndarray, y: np.ndarray, max_points: int = 4000):
+    """(t, y) with at most ~max_points samples: per bucket the first time with the bucket's min and max."""
+    n = t.size
+    if n <= max_points:
+        return t, y
+    b = max_points // 2
+    edges = np.linspace(0, n, b + 1).astype(int)
+    tt, yy = [], []
+    y2 = y if y.ndim == 2 else y[:, None]
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        if hi <= lo:
+            continue
+        seg = y2[lo:hi]
+        tt += [t[lo], t[hi - 1]]
+        yy += [np.nanmin(seg, axis=0), np.nanmax(seg, axis=0)]
+    out = np.array(yy)
+    return np.array(tt), (out if y.ndim == 2 else out[:, 0])
+
+
+def _groups(columns: list[str]) -> dict:
+    """{instance: {variable stem: [column indices]}} in column order."""
+    out: dict = {}
+    for j, c in enumerate(columns):
+        inst, var = c.split(".", 1)
+        stem = var.split("[", 1)[0]
+        out.setdefault(inst, {}).setdefault(stem, []).append(j)
+    return out
+
+
+def generic_figures(res, out_dir: str | None = None, max_panels: int = 12, title: str = "") -> list:
+    """One figure per instance (at most max_panels variables each); returns the Figures, and writes
+    plot_<instance>.png into out_dir when given."""
+    figs, paths = [], []
+    if res.time.size == 0:
+        return figs
+    for inst, vars_ in _groups(res.columns).items():
+        items = list(vars_.items())[:max_panels]
+        rows = len(items)
+        fig = new_figure(figsize=(8, 1.9 * rows + 0.8), layout="constrained")
+        axs = fig.subplots(rows, 1, sharex=True, squeeze=False)[:, 0]
+        for ax, (stem, idx) in zip(axs, items):
+            t, y = decimate(res.time, res.data[:, idx])
+            for k, j in enumerate(idx):
+                ax.plot(t, y[:, k], lw=1, label=res.columns[j].split(".", 1)[1] if len(idx) > 1 else None)
+            unit = res.units.get(res.columns[idx[0]], "")
+            ax.set_ylabel(f"{stem} [{unit}]" if unit else stem, fontsize=8)
+            ax.grid(alpha=0.3)
+            if len(idx) > 1 and len(idx) <= 8:
+                ax.legend(fontsize=7, loc="upper right")
+        axs[-1].set_xlabel("time [s]")
+        more = len(vars_) - len(items)
+        fig.suptitle(f"{title + ': ' if title else ''}instance {inst}" + (f" ({more} more variables not shown)" if more else ""))
+        figs.append(fig)
+        if out_dir:
+            paths.append(save_figure(fig, os.path.join(out_dir, f"plot_{inst}.png")))
+    return figs
