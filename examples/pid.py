@@ -16,9 +16,9 @@ from robofmu.codegen.model import Model
 
 def pid() -> Model:
     m = Model("pid", "PID speed controller with saturation and back-calculation anti-windup")
-    Kp = m.parameter("Kp", 60.0, unit="V.s/rad", min=0.0, tunable=True, description="proportional gain")
-    Ki = m.parameter("Ki", 200.0, unit="V/rad", min=0.0, tunable=True, description="integral gain")
-    Kd = m.parameter("Kd", 1.0, unit="V.s2/rad", min=0.0, tunable=True, description="derivative gain")
+    Kp = m.parameter("Kp", 100.0, unit="V.s/rad", min=0.0, tunable=True, description="proportional gain")
+    Ki = m.parameter("Ki", 500.0, unit="V/rad", min=0.0, tunable=True, description="integral gain")
+    Kd = m.parameter("Kd", 2.0, unit="V.s2/rad", min=0.0, tunable=True, description="derivative gain")
     Tf = m.parameter("T_f", 0.01, unit="s", min=1e-6, tunable=True, description="derivative filter time constant")
     Kaw = m.parameter("K_aw", 5.0, unit="rad/(V.s)", min=0.0, tunable=True,
                       description="anti-windup back-calculation gain")
