@@ -36,6 +36,9 @@ class _Sink:
 
 
 def _child(master: Master, sink: _Sink, conn, progress: bool):
+    import faulthandler
+
+    faulthandler.disable()  # a crash in an FMU is reported by the parent, without a C-level dump
     try:
         res = master.run(progress=progress, desc=os.path.basename(master.where), sink=sink)
         conn.send(("ok", res.complete, res.message, res.steps, res.wall_seconds, res.interrupted))

@@ -379,6 +379,7 @@ def resolve_fmus(sc: Scenario, cache_dir: str | None = None, log=None, jobs: int
 
     out: dict[str, str] = {}
     todo = {}  # cache path -> (what, stem, builder args)
+    users: dict[str, str] = {}  # cache path -> the first instance that needs it (for error messages)
     for inst in sc.instances.values():
         if inst.kind == "fmu":
             out[inst.name] = inst.fmu
@@ -396,6 +397,7 @@ def resolve_fmus(sc: Scenario, cache_dir: str | None = None, log=None, jobs: int
             job = ("model", mpath, mname, sc.fmi)
         path, rec, ok = fmucache.cached_entry(cache_dir, what, stem)
         out[inst.name] = path
+        users.setdefault(path, inst.name)
         if not ok:
             todo[path] = (what, stem, job)
     if not todo:
@@ -414,15 +416,20 @@ def resolve_fmus(sc: Scenario, cache_dir: str | None = None, log=None, jobs: int
             for path, what, stem, fut in futs:
                 err = fut.result()
                 if err:
-                    raise RobofmuError(err)
+                    raise _build_error(sc, users[path], err)
                 fmucache.store(what, stem, path, cache_dir)
     else:
         for path, (what, stem, job) in items:
             err = _build_job(job, path)
             if err:
-                raise RobofmuError(err)
+                raise _build_error(sc, users[path], err)
             fmucache.store(what, stem, path, cache_dir)
     return out
+
+
+def _build_error(sc: Scenario, name: str, err: str) -> ScenarioError:
+    inst = sc.instances[name]
+    return ScenarioError(sc.path, f"instances.{name}.model", inst.model, f"cannot be built: {err}")
 
 
 def _build_job(job, path) -> str | None:
@@ -437,7 +444,7 @@ def _build_job(job, path) -> str | None:
         else:
             fmucache.build_model_file(job[1], job[2], path, job[3])
     except RobofmuError as e:
-        return f"building {job[1]}: {e}"
+        return str(e)
     return None
 
 
