@@ -1,4 +1,4 @@
-"""Fixtures shared by the FMU test files."""
+"""Fixtures shared by the test files."""
 import pytest
 
 
@@ -10,3 +10,19 @@ def toys(tmp_path_factory):
     root = tmp_path_factory.getbasetemp() / "toys"
     root.mkdir(exist_ok=True)
     return tb.built_toys(str(root))
+
+
+@pytest.fixture(scope="session")
+def paper_runs():
+    """The 40 s paper loop for both controllers, monolithic (CVODES, rtol 1e-10): ~40 s of CPU, once per
+    session. {kind: (ClosedLoop, Trajectory, signals)}."""
+    from robofmu.robots.config import BuildConfig
+    from robofmu.robots.reference import closed_loop_signals, paper_loop, simulate_cvodes
+
+    cfg = BuildConfig()
+    out = {}
+    for kind in ("proposed", "comparison"):
+        cl = paper_loop(cfg, kind)
+        tr = simulate_cvodes(cl, 40.0, 1e-3)
+        out[kind] = (cl, tr, closed_loop_signals(cl, tr))
+    return out

@@ -18,18 +18,6 @@ def cfg():
     return BuildConfig()
 
 
-@pytest.fixture(scope="module")
-def paper_runs(cfg):
-    """The 40 s paper scenario for both controllers (CVODES, rtol 1e-10): ~35 s of CPU."""
-    plant = cfg.plant_block()
-    out = {}
-    for kind in ("proposed", "comparison"):
-        cl = closed_loop(plant, cfg.controller_block(kind))
-        tr = simulate_cvodes(cl, 40.0, 1e-3)
-        out[kind] = (cl, tr, closed_loop_signals(cl, tr))
-    return out
-
-
 def test_cvodes_and_rk4_agree(cfg):
     """RK4 at h = 1e-4 against CVODES (rtol 1e-10, atol 1e-12) over the 3 s transient.
 
@@ -63,8 +51,8 @@ def test_model_based_controller_tracks_exactly(cfg):
 def test_proposed_steady_state_error_far_below_comparison(paper_runs):
     s_p = summary_metrics(paper_runs["proposed"][2])
     s_c = summary_metrics(paper_runs["comparison"][2])
-    ep = np.array(s_p["max_abs_z1_30_40"])
-    ec = np.array(s_c["max_abs_z1_30_40"])
+    ep = np.array(s_p["max_abs_z1_ss"])
+    ec = np.array(s_c["max_abs_z1_ss"])
     assert np.all(ep < 1e-5), ep  # the paper reports |z11| ~ 9.0e-6, |z12| ~ 1.2e-5
     assert np.all(ec / ep > 50), ec / ep
     assert all(v is not None and v < 3.0 for v in s_p["settling_time_1e-4"])
@@ -85,9 +73,15 @@ def test_metrics_from_known_signal():
     z = np.column_stack([1e-3 * np.exp(-t), np.where(t < 5, 1e-2, 1e-5)])
     sig = {"time": t, "z1": z, "tau": np.column_stack([np.cos(t), -2 * np.ones_like(t)])}
     s = summary_metrics(sig)
-    assert s["max_abs_z1_30_40"][1] == pytest.approx(1e-5)
-    assert s["max_abs_z1_30_40"][0] == pytest.approx(1e-3 * np.exp(-30), rel=1e-6)
-    assert s["peak_abs_tau_0_0.1"] == pytest.approx([1.0, 2.0])
+    assert s["windows"] == {"steady_state": [30.0, 40.0], "rms": [20.0, 40.0], "peak": [0.0, 0.1]}
+    assert s["max_abs_z1_ss"][1] == pytest.approx(1e-5)
+    assert s["max_abs_z1_ss"][0] == pytest.approx(1e-3 * np.exp(-30), rel=1e-6)
+    assert s["peak_abs_tau"] == pytest.approx([1.0, 2.0])
+    assert s["effort_tau2"][1] == pytest.approx(4.0 * 40.0, rel=1e-9)
+    # windows follow the horizon: a 4 s signal has its steady state in [3, 4] s
+    short = summary_metrics({k: v[t <= 4.0] if k != "time" else v[v <= 4.0] for k, v in sig.items()})
+    assert short["windows"]["steady_state"] == [3.0, 4.0]
+    assert short["max_abs_z1_ss"][1] == pytest.approx(1e-2)
     assert s["settling_time_1e-4"][0] == pytest.approx(np.log(10), abs=1e-3)
     assert s["settling_time_1e-4"][1] == pytest.approx(5.0, abs=1e-3)
 
