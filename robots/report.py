@@ -24,19 +24,22 @@ def _style(label, i):
     return STYLE.get(label, (f"C{i}", "-"))
 
 
-def _save(fig, path):
-    return save_figure(fig, path)
-
-
 def _subplots(*args, **kw):
     fig = new_figure(figsize=kw.pop("figsize", (8, 5)), layout="constrained")
     axs = fig.subplots(*args, **kw)
     return fig, axs
 
 
-def paper_figures(runs: dict, out_dir: str) -> list[str]:
+def paper_figures(runs: dict, out_dir: str | None) -> list:
     """Figures 3-10 of the paper (for n joints: one tracking figure and one observer figure per joint)."""
-    os.makedirs(out_dir, exist_ok=True)
+    """The paper's Figures 3-10 from signal dicts {label: signals}; written as PNGs into out_dir (returns the
+    paths), or returned as matplotlib Figures when out_dir is None."""
+    if out_dir is not None:
+        os.makedirs(out_dir, exist_ok=True)
+
+    def _save(fig, name):
+        return fig if out_dir is None else save_figure(fig, os.path.join(out_dir, name))
+
     first = next(iter(runs.values()))
     n = first["q"].shape[1]
     paths = []
@@ -57,7 +60,7 @@ def paper_figures(runs: dict, out_dir: str) -> list[str]:
         a2.set_yscale("symlog", linthresh=1e-6)
         a2.grid(alpha=0.3)
         _legend(a2, loc="upper right", fontsize=8)
-        paths.append(_save(fig, os.path.join(out_dir, f"fig{num:02d}_tracking_joint{j + 1}.png")))
+        paths.append(_save(fig, f"fig{num:02d}_tracking_joint{j + 1}.png"))
         num += 1
     # Figure 5: velocities
     fig, axs = _subplots(n, 1, figsize=(8, 2.6 * n), sharex=True)
@@ -71,7 +74,7 @@ def paper_figures(runs: dict, out_dir: str) -> list[str]:
         _legend(ax, loc="upper right", fontsize=8)
     np.atleast_1d(axs)[0].set_title("Velocities of the joints")
     np.atleast_1d(axs)[-1].set_xlabel("time [s]")
-    paths.append(_save(fig, os.path.join(out_dir, f"fig{num:02d}_velocities.png")))
+    paths.append(_save(fig, f"fig{num:02d}_velocities.png"))
     num += 1
     # Figure 6: control inputs, with the first 0.1 s enlarged
     fig, axs = _subplots(n, 2, figsize=(10, 2.8 * n), gridspec_kw={"width_ratios": [3, 1]})
@@ -88,7 +91,7 @@ def paper_figures(runs: dict, out_dir: str) -> list[str]:
         axs[j, 1].set_title("0 - 0.1 s", fontsize=8)
     axs[0, 0].set_title("Control inputs (left: from 0.5 s on, scaled; right: start)")
     axs[-1, 0].set_xlabel("time [s]")
-    paths.append(_save(fig, os.path.join(out_dir, f"fig{num:02d}_control_inputs.png")))
+    paths.append(_save(fig, f"fig{num:02d}_control_inputs.png"))
     num += 1
     # Figure 7: weight norms
     fig, ax = _subplots(figsize=(8, 4))
@@ -102,7 +105,7 @@ def paper_figures(runs: dict, out_dir: str) -> list[str]:
     ax.set_ylabel("norm")
     ax.set_title("Norms of the adaptation weights")
     _legend(ax, fontsize=8)
-    paths.append(_save(fig, os.path.join(out_dir, f"fig{num:02d}_weight_norms.png")))
+    paths.append(_save(fig, f"fig{num:02d}_weight_norms.png"))
     num += 1
     # Figure 8: approximation errors
     fig, axs = _subplots(n, 1, figsize=(8, 2.6 * n), sharex=True)
@@ -115,7 +118,7 @@ def paper_figures(runs: dict, out_dir: str) -> list[str]:
         _legend(ax, loc="upper right", fontsize=8)
     np.atleast_1d(axs)[0].set_title("Approximation errors of the networks (target - $\\hat W^T S$)")
     np.atleast_1d(axs)[-1].set_xlabel("time [s]")
-    paths.append(_save(fig, os.path.join(out_dir, f"fig{num:02d}_approximation_errors.png")))
+    paths.append(_save(fig, f"fig{num:02d}_approximation_errors.png"))
     num += 1
     # Figures 9, 10: observer, true vs estimated
     obs = {lab: s for lab, s in runs.items() if "omega_hat" in s}
@@ -133,7 +136,7 @@ def paper_figures(runs: dict, out_dir: str) -> list[str]:
         a2.set_ylabel("error [N m]")
         a2.set_yscale("symlog", linthresh=1e-4)
         a2.set_xlabel("time [s]")
-        paths.append(_save(fig, os.path.join(out_dir, f"fig{num:02d}_observer_joint{j + 1}.png")))
+        paths.append(_save(fig, f"fig{num:02d}_observer_joint{j + 1}.png"))
         num += 1
     return paths
 
