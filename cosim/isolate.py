@@ -41,9 +41,10 @@ def _child(master: Master, sink: _Sink, conn, progress: bool):
     faulthandler.disable()  # a crash in an FMU is reported by the parent, without a C-level dump
     try:
         res = master.run(progress=progress, desc=os.path.basename(master.where), sink=sink)
-        conn.send(("ok", res.complete, res.message, res.steps, res.wall_seconds, res.interrupted))
+        conn.send(("ok", res.complete, res.message, res.steps, res.wall_seconds, res.interrupted,
+                   {k: v.tolist() for k, v in res.final.items()}))
     except BaseException as e:  # a bug of ours: report it rather than die silently
-        conn.send(("error", False, f"{type(e).__name__}: {e}", 0, 0.0, False))
+        conn.send(("error", False, f"{type(e).__name__}: {e}", 0, 0.0, False, {}))
     finally:
         conn.close()
         sys.stdout.flush()
@@ -88,9 +89,10 @@ def run_isolated(master: Master, progress: bool = False) -> CosimResult:
     rows = int(sink.rows[0])
     times, data = sink.times[:rows].copy(), sink.data[:rows].copy()
     if msg is not None and msg[0] == "ok":
-        _, complete, message, steps, wall, child_int = msg
+        _, complete, message, steps, wall, child_int, final = msg
         res = CosimResult(times, data, list(master.columns), complete, message, steps, wall, master.h,
-                          master.ordering, dict(master.units), child_int or interrupted)
+                          master.ordering, dict(master.units), child_int or interrupted,
+                          {k: np.asarray(v) for k, v in final.items()})
         if interrupted and complete:
             res.interrupted = True
         return res

@@ -81,6 +81,7 @@ class CosimResult:
     ordering: str
     units: dict = field(default_factory=dict)  # column -> unit string ("" if none)
     interrupted: bool = False
+    final: dict = field(default_factory=dict)  # "instance.variable" -> its value(s) when the run ended
 
     def get(self, instance: str, var: str) -> np.ndarray:
         """(K, n) array of `instance.var` (a vector name collects var[1..n]; a scalar gives (K, 1))."""
@@ -343,7 +344,7 @@ class Master:
     def __init__(self, instances: list[InstanceSpec], connections: list[tuple[str, str]], h: float,
                  t_stop: float, t0: float = 0.0, ordering: str = "gauss-seidel", record: list[str] | None = None,
                  record_every: int = 1, bound: float = 1e8, check_inputs: bool = False, where: str = "cosim",
-                 compiled: bool = True):
+                 compiled: bool = True, final: list[str] | None = None):
         if not (isinstance(h, (int, float)) and math.isfinite(h) and h > 0):
             raise CosimError(f"{where}: step = {h!r}: the communication step must be a finite number > 0")
         if not (math.isfinite(t_stop) and math.isfinite(t0) and t_stop > t0):
@@ -384,6 +385,14 @@ class Master:
         self._resolve_connections(connections, check_inputs)
         self._resolve_start()
         self._resolve_record(record)
+        self._final = []  # (name, side) read once when the run ends (e.g. the learned weights x.W)
+        for ref in final or []:
+            inst, var = self._split(ref, "final")
+            elems = inst.expand(var, f"{where}: final {ref!r}")
+            by_kind: dict = {}
+            for e in elems:
+                by_kind.setdefault(e.kind, []).append(e)
+            self._final += [(ref, _Side(inst, es)) for es in by_kind.values()]
         nrec = self.K // self.record_every + 2
         if nrec * (len(self.columns) + 1) * 8 > MAX_RECORD_BYTES:
             raise CosimError(f"{where}: recording {len(self.columns)} columns at {nrec:.3g} times needs "
@@ -634,6 +643,7 @@ class Master:
             row = int(rows[0])
         finally:
             bar.close()
+            final = self._read_final()
             for inst, st in states:
                 if st.value and inst.slave is not None:
                     try:
@@ -650,7 +660,20 @@ class Master:
         elif interrupted:
             message = f"interrupted (Ctrl-C) at t = {t0 + k * h:.10g} s after {k} of {K} steps"
         return CosimResult(times[:row].copy(), data[:row].copy(), list(self.columns), complete, message, k, wall, h,
-                           self.ordering, dict(self.units), interrupted)
+                           self.ordering, dict(self.units), interrupted, final)
+
+    def _read_final(self) -> dict:
+        out = {}
+        for ref, side in self._final:
+            if side.inst.slave is None:
+                continue
+            try:
+                side.bind(getter=True)
+                side.get()
+                out.setdefault(ref, []).extend(float(v) for v in side.view)
+            except Exception:  # the instance failed: no final values for it
+                pass
+        return {k: np.asarray(v) for k, v in out.items()}
 
     def _run_python(self, links, insts, states, data, times, rows, bar, bar_every, gs, pc):
         K, h, t0, m = self.K, self.h, self.t0, self.record_every

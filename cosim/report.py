@@ -17,6 +17,19 @@ class ReportError(RobofmuError):
     pass
 
 
+def final_variables(sc, mds) -> list:
+    """What the paper report reads at the end of a run: the learned weights x.W of every loop's controller."""
+    if sc.report not in ("auto", "paper"):
+        return []
+    from ..robots.report import find_loops
+
+    out = []
+    for c in find_loops(sc.connections, mds):
+        if any(v.name.startswith("x.W[") for v in mds[c].modelVariables):
+            out.append(f"{c}.x.W")
+    return out
+
+
 def paper_loops(sc, res, mds) -> dict:
     """{controller instance: signal dict} of the graph's paper loops (robots/report.py)."""
     from ..robots.report import add_network_target, find_loops, loop_signals
@@ -33,6 +46,8 @@ def paper_loops(sc, res, mds) -> dict:
                 add_network_target(sig, P.build, P.start, kind)
             except RobofmuError:
                 pass  # eps is a diagnostic only
+        if f"{c}.x.W" in res.final:
+            sig["W_final"] = res.final[f"{c}.x.W"]
         sig["_kind"], sig["_plant"] = kind, info["plant"]
         out[c] = sig
     return out

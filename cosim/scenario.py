@@ -566,19 +566,20 @@ def check_against_fmus(sc: Scenario, mds: dict) -> None:
 # running
 
 
-def make_master(sc: Scenario, fmus: dict, record=None, compiled: bool = True) -> Master:
+def make_master(sc: Scenario, fmus: dict, record=None, compiled: bool = True, final: list | None = None) -> Master:
     try:
         return Master([InstanceSpec(n, fmus[n], dict(i.start)) for n, i in sc.instances.items()], sc.connections,
                       sc.step, sc.stop_time, sc.start_time, sc.ordering, record if record is not None else sc.record,
-                      sc.record_every, sc.bound, where=sc.path, compiled=compiled)
+                      sc.record_every, sc.bound, where=sc.path, compiled=compiled, final=final)
     except CosimError as e:
         raise ScenarioError(sc.path, "scenario", os.path.basename(sc.path), str(e).replace(f"{sc.path}: ", "")) from None
 
 
 def simulate(sc: Scenario, fmus: dict, progress: bool = True, quiet: bool = False, isolate: bool = True,
-             compiled: bool = True) -> CosimResult:
-    """Co-simulate the graph (FMUs already resolved and checked); writes nothing."""
-    master = make_master(sc, fmus, compiled=compiled)
+             compiled: bool = True, final: list | None = None) -> CosimResult:
+    """Co-simulate the graph (FMUs already resolved and checked); writes nothing.  final: variables read
+    once at the end of the run (CosimResult.final)."""
+    master = make_master(sc, fmus, compiled=compiled, final=final)
     if isolate:
         from .isolate import run_isolated
 
@@ -638,7 +639,10 @@ def run(path_or_scenario, out_dir: str | None = None, fmu_cache_dir: str | None 
     sc, fmus, mds = prepare(sc, fmu_cache_dir, log)
     if out_dir is not None:
         R.start_run(out_dir, sc)
-    res = simulate(sc, fmus, progress=progress, quiet=quiet, isolate=isolate, compiled=compiled)
+    from .report import final_variables
+
+    res = simulate(sc, fmus, progress=progress, quiet=quiet, isolate=isolate, compiled=compiled,
+                   final=final_variables(sc, mds))
     summary = R.summary(sc, fmus, res)
     loops = {}
     from .report import apply_reports

@@ -200,10 +200,15 @@ def closed_loop_signals(cl: ClosedLoop, traj: Trajectory) -> dict[str, np.ndarra
         v = group("controller", key)
         if v is not None:
             sig[key] = v
+    xs = cl.controller.xslices()
+    if "W" in xs:  # the weights themselves (node x joint, column-major), for Fig. 7
+        sig["W"] = traj.X[:, cl.plant.nx + xs["W"].start: cl.plant.nx + xs["W"].stop]
     if "nn" in sig:
         # eq. (19) made exact: M x2' = tau - W^T S + omega  =>  omega = W^T S - J^T f - (C qd + G)
         sig["omega"] = sig["nn"] - sig["tau_f"] - sig["tau_bias"]
-        sig["eps"] = approximation_error(cl, sig)
+        fns = cl.plant.arm_functions
+        sig["nn_target"] = network_target(fns, cl.p_plant[: fns.n_params], cl.controller.options["kind"], sig)
+        sig["eps"] = sig["nn_target"] - sig["nn"]
     return sig
 
 
