@@ -35,7 +35,7 @@ def save_figure(fig, path: str, dpi: int = 110) -> str:
     return path
 
 
-def decimate(t: np.ndarray, y: np.ndarray, max_points: int = 4000):
+def decimate(t: np.ndarray, y: np.ndarray, max_points: int = 2000):
     """(t, y) with at most ~max_points samples: per bucket the first time with the bucket's min and max."""
     n = t.size
     if n <= max_points:

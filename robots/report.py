@@ -40,12 +40,16 @@ TARGETS = {"proposed": "$C(q,\\dot q)\\alpha + G(q)$ (eq. 17)",
            "comparison": "$M(q)\\dot\\alpha + C(q,\\dot q)\\alpha + G(q)$ (ref. [6])"}
 
 
-def paper_figures(runs: dict, out_dir: str | None) -> list:
+def paper_figures(runs: dict, out_dir: str | None, jobs: int = 2, want=None) -> list:
     """The paper's Figures 3-10 from signal dicts {label: signals} (for n joints: one tracking figure and one
     observer figure per joint); written as PNGs into out_dir (returns the paths), or returned as
-    matplotlib Figures when out_dir is None.  Long series are decimated for drawing."""
+    matplotlib Figures when out_dir is None.  Long series are decimated for drawing; with out_dir, `jobs`
+    forked processes draw the figures in parallel (want(number) selects a process's share)."""
     if out_dir is not None:
         os.makedirs(out_dir, exist_ok=True)
+    if want is None and out_dir is not None and jobs > 1:
+        return _parallel(runs, out_dir, jobs)
+    want = want or (lambda num: True)
 
     def _save(fig, name):
         return fig if out_dir is None else save_figure(fig, os.path.join(out_dir, name))
@@ -56,6 +60,9 @@ def paper_figures(runs: dict, out_dir: str | None) -> list:
     num = 3
     # Figures 3, 4: tracking of joint j and its error
     for j in range(n):
+        if not want(num):
+            num += 1
+            continue
         fig, (a1, a2) = _subplots(2, 1, figsize=(8, 6), sharex=True)
         if "xd" in first:
             _plot(a1, first["time"], first["xd"][:, j], "k-", lw=2.5, alpha=0.35, label=f"$x_{{d{j + 1}}}$ desired")
@@ -74,113 +81,120 @@ def paper_figures(runs: dict, out_dir: str | None) -> list:
         paths.append(_save(fig, f"fig{num:02d}_tracking_joint{j + 1}.png"))
         num += 1
     # Figure 5: velocities
-    fig, axs = _subplots(n, 1, figsize=(8, 2.6 * n), sharex=True)
-    for j, ax in enumerate(np.atleast_1d(axs)):
-        if "xd_dot" in first:
-            _plot(ax, first["time"], first["xd_dot"][:, j], "k-", lw=2.5, alpha=0.35, label="desired $\\dot x_d$")
-        for i, (lab, s) in enumerate(runs.items()):
-            c, ls = _style(lab, i)
-            _plot(ax, s["time"], s["qd"][:, j], color=c, ls=ls, lw=1, label=lab)
-        ax.set_ylabel(f"$\\dot q_{j + 1}$ [rad/s]")
-        _legend(ax, loc="upper right", fontsize=8)
-    np.atleast_1d(axs)[0].set_title(f"Fig. {num}: joint velocities and the desired velocities")
-    np.atleast_1d(axs)[-1].set_xlabel("time [s]")
-    paths.append(_save(fig, f"fig{num:02d}_velocities.png"))
+    if want(num):
+        fig, axs = _subplots(n, 1, figsize=(8, 2.6 * n), sharex=True)
+        for j, ax in enumerate(np.atleast_1d(axs)):
+            if "xd_dot" in first:
+                _plot(ax, first["time"], first["xd_dot"][:, j], "k-", lw=2.5, alpha=0.35, label="desired $\\dot x_d$")
+            for i, (lab, s) in enumerate(runs.items()):
+                c, ls = _style(lab, i)
+                _plot(ax, s["time"], s["qd"][:, j], color=c, ls=ls, lw=1, label=lab)
+            ax.set_ylabel(f"$\\dot q_{j + 1}$ [rad/s]")
+            _legend(ax, loc="upper right", fontsize=8)
+        np.atleast_1d(axs)[0].set_title(f"Fig. {num}: joint velocities and the desired velocities")
+        np.atleast_1d(axs)[-1].set_xlabel("time [s]")
+        paths.append(_save(fig, f"fig{num:02d}_velocities.png"))
     num += 1
     # Figure 6: control inputs, with the first 0.1 s enlarged
-    fig, axs = _subplots(n, 2, figsize=(10, 2.8 * n), gridspec_kw={"width_ratios": [3, 1]})
-    axs = np.atleast_2d(axs)
-    for j in range(n):
-        for i, (lab, s) in enumerate(runs.items()):
-            c, ls = _style(lab, i)
-            _plot(axs[j, 0], s["time"], s["tau"][:, j], color=c, ls=ls, lw=1, label=lab)
-            early = s["time"] <= 0.1 + 1e-12
-            axs[j, 1].plot(s["time"][early], s["tau"][early, j], color=c, ls=ls, lw=1)
-        axs[j, 0].set_ylabel(f"$\\tau_{j + 1}$ [N m]")
-        late = [s["tau"][s["time"] > 0.5, j] for s in runs.values()]
-        if any(v.size for v in late):
-            axs[j, 0].set_ylim(*_robust_limits(np.concatenate(late)))
-        _legend(axs[j, 0], loc="upper right", fontsize=8)
-        axs[j, 1].set_title("first 0.1 s (the paper's inset)", fontsize=8)
-        axs[j, 1].set_ylabel("[N m]", fontsize=8)
-    axs[0, 0].set_title(f"Fig. {num}: joint torques (left: axis scaled to t > 0.5 s; right: the start)")
-    axs[-1, 0].set_xlabel("time [s]")
-    axs[-1, 1].set_xlabel("time [s]")
-    paths.append(_save(fig, f"fig{num:02d}_control_inputs.png"))
+    if want(num):
+        fig, axs = _subplots(n, 2, figsize=(10, 2.8 * n), gridspec_kw={"width_ratios": [3, 1]})
+        axs = np.atleast_2d(axs)
+        for j in range(n):
+            for i, (lab, s) in enumerate(runs.items()):
+                c, ls = _style(lab, i)
+                _plot(axs[j, 0], s["time"], s["tau"][:, j], color=c, ls=ls, lw=1, label=lab)
+                early = s["time"] <= 0.1 + 1e-12
+                axs[j, 1].plot(s["time"][early], s["tau"][early, j], color=c, ls=ls, lw=1)
+            axs[j, 0].set_ylabel(f"$\\tau_{j + 1}$ [N m]")
+            late = [s["tau"][s["time"] > 0.5, j] for s in runs.values()]
+            if any(v.size for v in late):
+                axs[j, 0].set_ylim(*_robust_limits(np.concatenate(late)))
+            _legend(axs[j, 0], loc="upper right", fontsize=8)
+            axs[j, 1].set_title("first 0.1 s (the paper's inset)", fontsize=8)
+            axs[j, 1].set_ylabel("[N m]", fontsize=8)
+        axs[0, 0].set_title(f"Fig. {num}: joint torques (left: axis scaled to t > 0.5 s; right: the start)")
+        axs[-1, 0].set_xlabel("time [s]")
+        axs[-1, 1].set_xlabel("time [s]")
+        paths.append(_save(fig, f"fig{num:02d}_control_inputs.png"))
     num += 1
     # Figure 7: the weights: their norms on a log axis, and the largest weights themselves where recorded
-    fig, (a1, a2) = _subplots(2, 1, figsize=(8, 6.5))  # bottom: its own x axis (time, or node index)
-    shown, lows = None, []
-    for i, (lab, s) in enumerate(runs.items()):
-        c, _ = _style(lab, i)
-        if "W_norm" in s:
-            pos = s["time"] > s["time"][0]
-            for j in range(n):
-                w = s["W_norm"][pos, j]
-                _plot(a1, s["time"][pos], w, color=c, ls=["-", "--", ":", "-."][j % 4],
-                      lw=1, label=f"$\\|\\hat W_{j + 1}\\|$ {lab} (final {s['W_norm'][-1, j]:.2g} N m)")
-                if np.any(w > 0):
-                    lows.append(np.min(w[w > 0]))
-        if "W" in s and s["W"].shape[1]:  # trajectories of the 6 largest weights
-            W = s["W"]
-            for k in np.argsort(-np.abs(W[-1]))[:6]:
-                _plot(a2, s["time"], W[:, k], color=c, lw=0.8, alpha=0.8)
-            shown = "time"
-        elif "W_final" in s and s["W_final"].size and shown != "time":  # the learned weights, node x joint
-            Wf = s["W_final"].reshape(-1, n, order="F")
-            for j in range(n):
-                a2.plot(np.arange(1, Wf.shape[0] + 1), Wf[:, j], color=c, ls=["-", "--", ":", "-."][j % 4], lw=0.8,
-                        label=f"joint {j + 1} {lab}")
-            shown = "final"
-    a1.set_yscale("log")
-    if lows:
-        a1.set_ylim(bottom=max(min(lows) / 3, 1e-12))
-    a1.set_ylabel("$\\|\\hat W_i\\|$ [N m] (log)")
-    a1.set_xlabel("time [s]")
-    a1.grid(alpha=0.3, which="both")
-    _legend(a1, fontsize=7, loc="lower right")
-    a1.set_title(f"Fig. {num}: adaptation weights: norms per joint (top) and "
-                 + ("the 6 largest weights" if shown == "time" else "the weights at the end of the run" if shown
-                    else "the weights (not recorded)") + " (bottom)", fontsize=10)
-    if shown == "time":
-        a2.set_ylabel("$\\hat W_{kj}$ [N m]")
-        a2.set_xlabel("time [s]")
-    elif shown == "final":
-        a2.set_ylabel("final $\\hat W_{kj}$ [N m]")
-        a2.set_xlabel("RBF node k")
-        _legend(a2, fontsize=7, loc="upper right")
-    else:
-        a2.text(0.5, 0.5, "weights not recorded", ha="center", va="center", transform=a2.transAxes, color="0.4")
-        a2.set_yticks([])
-    paths.append(_save(fig, f"fig{num:02d}_weight_norms.png"))
+    if want(num):
+        fig, (a1, a2) = _subplots(2, 1, figsize=(8, 6.5))  # bottom: its own x axis (time, or node index)
+        shown, lows = None, []
+        for i, (lab, s) in enumerate(runs.items()):
+            c, _ = _style(lab, i)
+            if "W_norm" in s:
+                pos = s["time"] > s["time"][0]
+                for j in range(n):
+                    w = s["W_norm"][pos, j]
+                    _plot(a1, s["time"][pos], w, color=c, ls=["-", "--", ":", "-."][j % 4],
+                          lw=1, label=f"$\\|\\hat W_{j + 1}\\|$ {lab} (final {s['W_norm'][-1, j]:.2g} N m)")
+                    if np.any(w > 0):
+                        lows.append(np.min(w[w > 0]))
+            if "W" in s and s["W"].shape[1]:  # trajectories of the 6 largest weights
+                W = s["W"]
+                for k in np.argsort(-np.abs(W[-1]))[:6]:
+                    _plot(a2, s["time"], W[:, k], color=c, lw=0.8, alpha=0.8)
+                shown = "time"
+            elif "W_final" in s and s["W_final"].size and shown != "time":  # the learned weights, node x joint
+                Wf = s["W_final"].reshape(-1, n, order="F")
+                for j in range(n):
+                    a2.plot(np.arange(1, Wf.shape[0] + 1), Wf[:, j], color=c, ls=["-", "--", ":", "-."][j % 4], lw=0.8,
+                            label=f"joint {j + 1} {lab}")
+                shown = "final"
+        a1.set_yscale("log")
+        if lows:
+            a1.set_ylim(bottom=max(min(lows) / 3, 1e-12))
+        a1.set_ylabel("$\\|\\hat W_i\\|$ [N m] (log)")
+        a1.set_xlabel("time [s]")
+        a1.grid(alpha=0.3, which="both")
+        _legend(a1, fontsize=7, loc="lower right")
+        a1.set_title(f"Fig. {num}: adaptation weights: norms per joint (top) and "
+                     + ("the 6 largest weights" if shown == "time" else "the weights at the end of the run" if shown
+                        else "the weights (not recorded)") + " (bottom)", fontsize=10)
+        if shown == "time":
+            a2.set_ylabel("$\\hat W_{kj}$ [N m]")
+            a2.set_xlabel("time [s]")
+        elif shown == "final":
+            a2.set_ylabel("final $\\hat W_{kj}$ [N m]")
+            a2.set_xlabel("RBF node k")
+            _legend(a2, fontsize=7, loc="upper right")
+        else:
+            a2.text(0.5, 0.5, "weights not recorded", ha="center", va="center", transform=a2.transAxes, color="0.4")
+            a2.set_yticks([])
+        paths.append(_save(fig, f"fig{num:02d}_weight_norms.png"))
     num += 1
     # Figure 8: what each network is meant to approximate, its output, and the error
-    fig, axs = _subplots(2 * n, 1, figsize=(8, 2.3 * 2 * n), sharex=True)
-    axs = np.atleast_1d(axs)
-    for j in range(n):
-        a_out, a_err = axs[2 * j], axs[2 * j + 1]
-        for i, (lab, s) in enumerate(runs.items()):
-            c, ls = _style(lab, i)
-            if "nn_target" in s:
-                _plot(a_out, s["time"], s["nn_target"][:, j], color=c, ls=":", lw=1.5, label=f"target {lab}")
-            if "nn" in s:
-                _plot(a_out, s["time"], s["nn"][:, j], color=c, ls="-", lw=1, label=f"network output {lab}")
-            if "eps" in s:
-                _plot(a_err, s["time"], s["eps"][:, j], color=c, ls=ls, lw=1, label=lab)
-        a_out.set_ylabel(f"joint {j + 1} [N m]")
-        a_err.set_ylabel(f"$\\varepsilon_{j + 1}$ [N m]")
-        a_err.set_yscale("symlog", linthresh=1e-3)
-        _legend(a_out, loc="upper right", fontsize=7)
-        _legend(a_err, loc="upper right", fontsize=7)
-    kinds = [lab for lab in runs if lab in TARGETS] or list(TARGETS)
-    axs[0].set_title(f"Fig. {num}: network output $\\hat W^T S(Z)$ against its target, and the error "
-                     "$\\varepsilon$ = target - output\n" + "; ".join(f"{k}: {TARGETS[k]}" for k in kinds), fontsize=9)
-    axs[-1].set_xlabel("time [s]")
-    paths.append(_save(fig, f"fig{num:02d}_approximation_errors.png"))
+    if want(num):
+        fig, axs = _subplots(2 * n, 1, figsize=(8, 2.3 * 2 * n), sharex=True)
+        axs = np.atleast_1d(axs)
+        for j in range(n):
+            a_out, a_err = axs[2 * j], axs[2 * j + 1]
+            for i, (lab, s) in enumerate(runs.items()):
+                c, ls = _style(lab, i)
+                if "nn_target" in s:
+                    _plot(a_out, s["time"], s["nn_target"][:, j], color=c, ls=":", lw=1.5, label=f"target {lab}")
+                if "nn" in s:
+                    _plot(a_out, s["time"], s["nn"][:, j], color=c, ls="-", lw=1, label=f"network output {lab}")
+                if "eps" in s:
+                    _plot(a_err, s["time"], s["eps"][:, j], color=c, ls=ls, lw=1, label=lab)
+            a_out.set_ylabel(f"joint {j + 1} [N m]")
+            a_err.set_ylabel(f"$\\varepsilon_{j + 1}$ [N m]")
+            a_err.set_yscale("symlog", linthresh=1e-3)
+            _legend(a_out, loc="upper right", fontsize=7)
+            _legend(a_err, loc="upper right", fontsize=7)
+        kinds = [lab for lab in runs if lab in TARGETS] or list(TARGETS)
+        axs[0].set_title(f"Fig. {num}: network output $\\hat W^T S(Z)$ against its target, and the error "
+                         "$\\varepsilon$ = target - output\n" + "; ".join(f"{k}: {TARGETS[k]}" for k in kinds), fontsize=9)
+        axs[-1].set_xlabel("time [s]")
+        paths.append(_save(fig, f"fig{num:02d}_approximation_errors.png"))
     num += 1
     # Figures 9, 10: observer, true vs estimated
     obs = {lab: s for lab, s in runs.items() if "omega_hat" in s}
     for j in range(n):
+        if not want(num):
+            num += 1
+            continue
         fig, (a1, a2) = _subplots(2, 1, figsize=(8, 5.5), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
         for i, (lab, s) in enumerate(obs.items()):
             _plot(a1, s["time"], s["omega"][:, j], "k-", lw=2.5, alpha=0.35, label=f"$\\omega_{j + 1}$ true ({lab})")
@@ -199,6 +213,29 @@ def paper_figures(runs: dict, out_dir: str | None) -> list:
         paths.append(_save(fig, f"fig{num:02d}_observer_joint{j + 1}.png"))
         num += 1
     return paths
+
+
+def _parallel(runs, out_dir, jobs):
+    """Draw the figures in `jobs` forked processes (the signals are shared copy-on-write); the parent
+    draws its share too, and returns every path in figure order."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("fork")
+    procs = [ctx.Process(target=_draw_share, args=(runs, out_dir, jobs, k)) for k in range(1, jobs)]
+    for p in procs:
+        p.start()
+    paths = paper_figures(runs, out_dir, jobs=1, want=lambda num: num % jobs == 0)
+    for p in procs:
+        p.join()
+    bad = [p.exitcode for p in procs if p.exitcode != 0]
+    if bad:
+        raise RuntimeError(f"drawing figures failed in a worker (exit codes {bad})")
+    names = sorted(f for f in os.listdir(out_dir) if f.startswith("fig") and f.endswith(".png"))
+    return [os.path.join(out_dir, f) for f in names]
+
+
+def _draw_share(runs, out_dir, jobs, k):
+    paper_figures(runs, out_dir, jobs=1, want=lambda num: num % jobs == k)
 
 
 def _legend(ax, **kw):
