@@ -1,17 +1,19 @@
-"""robofmu.fmu.build: Block -> FMI 2.0 Co-Simulation FMU (.fmu zip).
+"""robofmu.fmu.build: Block -> FMU (.fmu zip) with both Co-Simulation and Model Exchange, FMI 2.0 or 3.0.
 
-Layout of the archive:
+Layout of the archive (FMI 2.0 / FMI 3.0):
     modelDescription.xml
-    binaries/linux64/<modelIdentifier>.so
-    sources/  fmi2_wrapper.c robofmu_model.h model.c model.h <id>_casadi.c <id>_casadi.h
-              fmi2Functions.h fmi2FunctionTypes.h fmi2TypesPlatform.h (copied from fmpy, BSD)
+    binaries/linux64/<modelIdentifier>.so          binaries/x86_64-linux/<modelIdentifier>.so
+    sources/  fmi2_wrapper.c / fmi3_wrapper.c, rf_core.h, robofmu_model.h, model.c, model.h,
+              <id>_casadi.c, <id>_casadi.h, the FMI headers of that version (copied from fmpy, BSD),
+              FMI 3.0 only: buildDescription.xml (the source files; FMI 2.0 lists them in <SourceFiles>)
 
 The build happens in a temporary directory; the zip is written to a temporary file next to the
 target and renamed onto it, so a failed build never leaves a half-written .fmu.
 
-GUID: uuid from sha256 over the modelDescription.xml (with a placeholder GUID) and every
-generated or copied source file, so rebuilding the same model gives the same GUID and any change
-(a parameter default, a Function, the wrapper) gives a new one.
+GUID (FMI 3.0: instantiationToken): uuid from sha256 over the modelDescription.xml (with a
+placeholder GUID and a placeholder generationDateAndTime) and every generated or copied source
+file, so rebuilding the same model gives the same GUID and any change (a parameter default, a
+Function, the wrapper, the default experiment) gives a new one.  The build date is not part of it.
 """
 from __future__ import annotations
 
@@ -35,8 +37,13 @@ from . import glue
 from .spec import FmuSpec, make_spec
 
 C_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "c")
-WRAPPER_FILES = ("fmi2_wrapper.c", "robofmu_model.h")
-FMI_HEADERS = ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h")
+WRAPPERS = {2: "fmi2_wrapper.c", 3: "fmi3_wrapper.c"}
+COMMON_C_FILES = ("rf_core.h", "robofmu_model.h")
+WRAPPER_FILES = (WRAPPERS[2],) + COMMON_C_FILES  # FMI 2.0 (kept for callers of the old name)
+HEADERS = {2: ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h"),
+           3: ("fmi3Functions.h", "fmi3FunctionTypes.h", "fmi3PlatformTypes.h")}
+FMI_HEADERS = HEADERS[2]
+DATE_PLACEHOLDER = "1970-01-01T00:00:00Z"
 
 CC = os.environ.get("ROBOFMU_CC", "gcc")
 CFLAGS = ["-std=c99", "-Wall", "-Wextra", "-pedantic", "-O2", "-fPIC", "-fvisibility=hidden"]
@@ -71,21 +78,23 @@ class BuildResult:
     compiler_warnings: str = ""  # stderr of the compiler (empty when warning-clean)
     build_dir: str | None = None  # the kept unzipped tree (keep_dir)
     timings: dict = field(default_factory=dict)
+    fmi_version: int = 2
+    input_hold: str = ""  # how the step follows input derivatives (codegen.cgen.input_hold_step)
 
 
-def platform_dir() -> str:
+def platform_dir(fmi_version: int = 2) -> str:
     if sys.platform.startswith("linux") and platform.machine() in ("x86_64", "AMD64"):
-        return "linux64"
+        return "linux64" if fmi_version == 2 else "x86_64-linux"
     raise FmuBuildError(f"robofmu builds FMU binaries for linux64 only (this is {sys.platform}/{platform.machine()})")
 
 
-def fmi_header_dir() -> str:
+def fmi_header_dir(fmi_version: int = 2) -> str:
     try:
         import fmpy
     except ImportError as e:  # pragma: no cover
-        raise FmuBuildError("fmpy is needed for the FMI 2.0 headers (pip install fmpy)") from e
+        raise FmuBuildError("fmpy is needed for the FMI headers (pip install fmpy)") from e
     d = os.path.join(os.path.dirname(fmpy.__file__), "c-code")
-    missing = [h for h in FMI_HEADERS if not os.path.isfile(os.path.join(d, h))]
+    missing = [h for h in HEADERS[fmi_version] if not os.path.isfile(os.path.join(d, h))]
     if missing:
         raise FmuBuildError(f"FMI headers {missing} not found in {d}")
     return d
@@ -151,17 +160,35 @@ def _zip_tree(root: str, zip_path: str) -> None:
                 zf.writestr(info, fh.read())
 
 
+def build_description_xml(model_identifier: str, c_files: list[str]) -> str:
+    """sources/buildDescription.xml of an FMI 3.0 FMU (what `fmpy compile` and other importers build)."""
+    from xml.sax.saxutils import quoteattr
+
+    L = ['<?xml version="1.0" encoding="UTF-8"?>', '<fmiBuildDescription fmiVersion="3.0">',
+         f"  <BuildConfiguration modelIdentifier={quoteattr(model_identifier)}>",
+         '    <SourceFileSet language="C99">']
+    L += [f"      <SourceFile name={quoteattr(f)}/>" for f in c_files]
+    L += ["    </SourceFileSet>", "  </BuildConfiguration>", "</fmiBuildDescription>", ""]
+    return "\n".join(L)
+
+
 def build_fmu(block: Block, fmu_path: str, model_identifier: str | None = None, step_size: float = 1e-3,
               keep_dir: str | None = None, extra_cflags: list[str] | None = None, jobs: int = 2,
-              stop_time: float = 40.0) -> BuildResult:
-    """Build `block` into the Co-Simulation FMU `fmu_path` (atomically replaced).
+              stop_time: float = 40.0, *, start_time: float = 0.0, tolerance: float = 1e-6,
+              fmi_version: int = 2) -> BuildResult:
+    """Build `block` into the FMU `fmu_path` (atomically replaced), Co-Simulation and Model Exchange.
 
+    step_size, start_time, stop_time, tolerance: the DefaultExperiment (the application decides).
+    fmi_version: 2 (FMI 2.0) or 3 (FMI 3.0); the model code is the same, only the wrapper differs.
     keep_dir: if given, the unzipped FMU tree (plus obj/) is copied there for inspection.
     extra_cflags: appended to the compile flags of every file (e.g. ["-Werror"]).
     """
+    if fmi_version not in WRAPPERS:
+        raise FmuBuildError(f"fmi_version = {fmi_version!r}: robofmu builds FMI 2.0 (2) or FMI 3.0 (3) FMUs")
     t0 = time.perf_counter()
-    plat = platform_dir()
-    spec = make_spec(block, model_identifier, step_size=step_size, stop_time=stop_time)
+    plat = platform_dir(fmi_version)
+    spec = make_spec(block, model_identifier, step_size=step_size, start_time=start_time, stop_time=stop_time,
+                     tolerance=tolerance)
     mid = spec.model_identifier
     fmu_path = os.path.abspath(fmu_path)
     out_dir = os.path.dirname(fmu_path)
@@ -173,22 +200,26 @@ def build_fmu(block: Block, fmu_path: str, model_identifier: str | None = None, 
         bindir = os.path.join(root, "binaries", plat)
         os.makedirs(src)
         os.makedirs(bindir)
-        gen = generate_c(block, src, mid)
+        gen = generate_c(block, src, mid, fmu_extras=True)
         with open(gen.c_file, encoding="utf-8") as fh:
             casadi_c = glue.CASADI_PREAMBLE + fh.read()
         with open(gen.c_file, "w", encoding="utf-8") as fh:
             fh.write(casadi_c)
-        for f in WRAPPER_FILES:
+        wrapper = WRAPPERS[fmi_version]
+        for f in (wrapper,) + COMMON_C_FILES:
             shutil.copyfile(os.path.join(C_DIR, f), os.path.join(src, f))
-        hdir = fmi_header_dir()
-        for f in FMI_HEADERS:
+        hdir = fmi_header_dir(fmi_version)
+        for f in HEADERS[fmi_version]:
             shutil.copyfile(os.path.join(hdir, f), os.path.join(src, f))
         casadi_c_name = os.path.basename(gen.c_file)
-        c_files = ["fmi2_wrapper.c", "model.c", casadi_c_name]
+        c_files = [wrapper, "model.c", casadi_c_name]
         model_c = glue.model_c(spec, gen)
         with open(os.path.join(src, "model.c"), "w", encoding="utf-8") as fh:
             fh.write(model_c)
-        xml0 = spec.model_description_xml(glue.GUID_PLACEHOLDER, c_files)
+        if fmi_version == 3:
+            with open(os.path.join(src, "buildDescription.xml"), "w", encoding="utf-8") as fh:
+                fh.write(build_description_xml(mid, c_files))
+        xml0 = spec.model_description_xml(glue.GUID_PLACEHOLDER, c_files, fmi_version, DATE_PLACEHOLDER)
         parts = [xml0.encode(), glue.model_h(spec, gen, glue.GUID_PLACEHOLDER).encode()]
         for f in sorted(os.listdir(src)):
             with open(os.path.join(src, f), "rb") as fh:
@@ -198,7 +229,7 @@ def build_fmu(block: Block, fmu_path: str, model_identifier: str | None = None, 
         with open(os.path.join(src, "model.h"), "w", encoding="utf-8") as fh:
             fh.write(model_h)
         with open(os.path.join(root, "modelDescription.xml"), "w", encoding="utf-8") as fh:
-            fh.write(spec.model_description_xml(guid, c_files))
+            fh.write(spec.model_description_xml(guid, c_files, fmi_version))
         t1 = time.perf_counter()
         so = os.path.join(bindir, mid + ".so")
         warnings = compile_sources(src, c_files, [casadi_c_name], so, os.path.join(tmp, "obj"), extra_cflags, jobs)
@@ -207,6 +238,7 @@ def build_fmu(block: Block, fmu_path: str, model_identifier: str | None = None, 
         os.close(fd)
         try:
             _zip_tree(root, tmp_zip)
+            os.chmod(tmp_zip, 0o644)  # mkstemp creates 0600; an FMU is a shareable artifact
             os.replace(tmp_zip, fmu_path)
         except BaseException:
             if os.path.exists(tmp_zip):
@@ -225,6 +257,7 @@ def build_fmu(block: Block, fmu_path: str, model_identifier: str | None = None, 
             path=fmu_path, guid=guid, model_identifier=mid, c_bytes=c_bytes,
             casadi_c_bytes=os.path.getsize(gen.c_file), so_bytes=os.path.getsize(so),
             generation_seconds=t1 - t0, compile_seconds=t2 - t1, spec=spec, compiler_warnings=warnings,
-            build_dir=kept, timings={"casadi_codegen": gen.seconds, "zip": time.perf_counter() - t2})
+            build_dir=kept, timings={"casadi_codegen": gen.seconds, "zip": time.perf_counter() - t2},
+            fmi_version=fmi_version, input_hold=gen.input_hold)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

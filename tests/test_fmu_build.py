@@ -67,12 +67,25 @@ def test_spec_value_references_and_names():
     block = tb.toy_controller()
     spec = make_spec(block)
     assert [v.value_reference for v in spec.variables] == list(range(len(spec.variables)))
-    assert len(spec.variables) == block.np + block.nu + block.ny + block.nx
+    assert len(spec.variables) == block.np + block.nu + block.ny + 2 * block.nx  # + der(x)
     assert spec.by_name("W0[3,2]").causality == "parameter" and spec.by_name("W0[3,2]").index == 11 + 4 + 2
     assert spec.by_name("x.W[1,1]").causality == "local"
     assert spec.by_name("tau[1]").initial == "calculated"
     assert spec.by_name("q[1]").causality == "input" and spec.by_name("q[1]").initial is None
-    assert spec.by_name("Kp[2]").start == 15.0 and spec.by_name("Kp[2]").variability == "fixed"
+    assert spec.by_name("Kp[2]").start == 15.0 and spec.by_name("Kp[2]").variability == "tunable"
+    assert spec.by_name("W0[3,2]").variability == "fixed"
+    d = spec.by_name("der(x.W[3,2])")
+    assert d.array == "d" and d.derivative == spec.by_name("x.W[3,2]").ordinal and d.value_reference > \
+        spec.by_name("x.vhat[2]").value_reference
+    # FMI 3.0: one variable per Signal, time first; matrices 2-D, row-major start values
+    v3 = {v.name: v for v in spec.variables3}
+    assert spec.variables3[0].name == "time" and spec.variables3[0].causality == "independent"
+    assert v3["W0"].dims == (4, 2) and v3["q"].dims == (2,) and v3["gamma"].dims == ()
+    import numpy as np
+
+    W0 = np.array(block.parameters[-1].start).reshape(4, 2, order="F")  # CasADi: column-major
+    assert v3["W0"].start == tuple(W0.ravel(order="C"))
+    assert v3["der(x.W)"].derivative == v3["x.W"].value_reference
 
 
 def test_spec_rejects_bad_names():
@@ -96,31 +109,53 @@ def _md(path):
 
 
 def test_model_structure_dependencies_exact(toys):
+    # knowns of Outputs and Derivatives (with <Derivatives> present): inputs and continuous states
     md = _md(toys["plant"]["fmu"])
     assert {o.variable.name: [d.name for d in o.dependencies] for o in md.outputs} == {
-        "q[1]": [], "q[2]": [], "qdot[1]": [], "qdot[2]": [], "energy": []}
-    assert all(v.causality != "local" for v in (o.variable for o in md.outputs))
+        "q[1]": ["x.q[1]"], "q[2]": ["x.q[2]"], "qdot[1]": ["x.qdot[1]"], "qdot[2]": ["x.qdot[2]"],
+        "energy": ["x.q[1]", "x.q[2]", "x.qdot[1]", "x.qdot[2]"]}
+    ders = {d.variable.name: [k.name for k in d.dependencies] for d in md.derivatives}
+    assert ders["der(x.q[1])"] == ["x.qdot[1]"]
+    assert ders["der(x.qdot[1])"] == ["tau[1]", "x.q[1]", "x.q[2]", "x.qdot[1]"]
+    assert md.derivatives[0].variable.derivative.name == "x.q[1]"
     md = _md(toys["ctrl"]["fmu"])
     deps = {o.variable.name: [d.name for d in o.dependencies] for o in md.outputs}
-    assert deps["tau[1]"] == ["q[1]", "q[2]", "qdot[1]", "qdot[2]"]
-    assert deps["diag[1]"] == [] and deps["diag[2]"] == ["qdot[1]", "qdot[2]"]
+    assert [d for d in deps["tau[1]"] if not d.startswith("x.")] == ["q[1]", "q[2]", "qdot[1]", "qdot[2]"]
+    assert "x.z1i[1]" in deps["tau[1]"] and "x.z1i[2]" not in deps["tau[1]"]
+    assert deps["diag[1]"] == [f"x.W[{i},{j}]" for j in (1, 2) for i in range(1, 5)]
+    assert deps["diag[2]"] == ["qdot[1]", "qdot[2]", "x.vhat[1]", "x.vhat[2]"]
     init = {u.variable.name: [d.name for d in u.dependencies] for u in md.initialUnknowns}
-    assert set(init) == {"tau[1]", "tau[2]", "diag[1]", "diag[2]"}
+    assert {"tau[1]", "tau[2]", "diag[1]", "diag[2]"} <= set(init)
+    assert "x.W[1,1]" in init and "der(x.W[1,1])" in init and len(init) == 4 + 12 + 12
     assert "W0[1,1]" in init["tau[1]"] and "W0[1,2]" not in init["tau[1]"] and "Kp[1]" in init["tau[1]"]
+    assert init["x.W[3,2]"] == ["W0[3,2]"] and init["x.vhat[1]"] == ["qdot[1]"]
 
 
 def test_model_description_content(toys):
     md = _md(toys["ctrl"]["fmu"])
-    cs = md.coSimulation
+    cs, me = md.coSimulation, md.modelExchange
     assert md.fmiVersion == "2.0" and md.generationTool == "robofmu"
     assert md.variableNamingConvention == "structured"
-    assert cs.modelIdentifier == "toy_ctrl" and cs.canHandleVariableCommunicationStepSize
+    assert (md.author, md.version, md.license) == ("robofmu", "1.0", "BSD-3-Clause")  # defaults: no Model
+    assert re.fullmatch(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ", md.generationDateAndTime)
+    assert cs.modelIdentifier == me.modelIdentifier == "toy_ctrl" and cs.canHandleVariableCommunicationStepSize
     assert cs.canGetAndSetFMUstate and cs.canSerializeFMUstate and not cs.canNotUseMemoryManagementFunctions
+    assert cs.canInterpolateInputs and cs.maxOutputDerivativeOrder == 1 and cs.providesDirectionalDerivative
+    assert me.providesDirectionalDerivative and not me.needsCompletedIntegratorStep and me.canGetAndSetFMUstate
+    assert md.numberOfEventIndicators == 0 and md.numberOfContinuousStates == 12
     files = md.buildConfigurations[0].sourceFileSets[0].sourceFiles
     assert files == ["fmi2_wrapper.c", "model.c", "toy_ctrl_casadi.c"]
     de = md.defaultExperiment
     assert float(de.startTime) == 0 and float(de.stopTime) == 40 and float(de.stepSize) == 1e-3
+    assert float(de.tolerance) == 1e-6
     assert {u.name for u in md.unitDefinitions} == {v.unit for v in md.modelVariables if v.unit}
+    units = {u.name: u for u in md.unitDefinitions}
+    bu = units["N.m/(rad.s)"].baseUnit
+    assert (bu.kg, bu.m, bu.s, bu.A, bu.rad) == (1, 2, -3, 0, -1)
+    assert [(d.name, d.factor) for d in units["rad"].displayUnits] == [("deg", 180 / 3.141592653589793)]
+    v = {x.name: x for x in md.modelVariables}
+    assert v["Kp[1]"].variability == "tunable" and v["W0[1,1]"].variability == "fixed"
+    assert v["der(x.W[2,1])"].derivative is v["x.W[2,1]"] and v["der(x.W[2,1])"].unit == "N.m/s"
     assert [c.name for c in md.logCategories] == ["logEvents", "logCalls", "logStatusWarning", "logStatusDiscard",
                                             "logStatusError", "logStatusFatal", "logAll"]
     # the C wrapper knows exactly the declared categories
@@ -140,7 +175,7 @@ def test_archive_layout(toys):
     with zipfile.ZipFile(toys["ctrl"]["fmu"]) as zf:
         names = set(zf.namelist())
     assert {"modelDescription.xml", "binaries/linux64/toy_ctrl.so", "sources/fmi2_wrapper.c",
-            "sources/robofmu_model.h", "sources/model.c", "sources/model.h", "sources/toy_ctrl_casadi.c",
+            "sources/robofmu_model.h", "sources/rf_core.h", "sources/model.c", "sources/model.h", "sources/toy_ctrl_casadi.c",
             "sources/toy_ctrl_casadi.h", "sources/fmi2Functions.h", "sources/fmi2FunctionTypes.h",
             "sources/fmi2TypesPlatform.h"} == names
 
@@ -149,15 +184,24 @@ def test_archive_layout(toys):
 # GUID, compiler hygiene, atomic build
 # ------------------------------------------------------------------------------------------
 
-def test_guid_reproducible_and_content_sensitive(toys, tmp_path):
+def test_guid_reproducible_and_content_sensitive(toys, tmp_path, monkeypatch):
     from robofmu.fmu.build import build_fmu
 
     first = toys["plant"]["result"]
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "1700000000")
     again = build_fmu(tb.toy_plant(), str(tmp_path / "again.fmu"))
-    assert again.guid == first.guid
+    assert again.guid == first.guid  # the build date is not part of the GUID
+    undated = re.compile(rb'generationDateAndTime="[^"]*"')
     with zipfile.ZipFile(toys["plant"]["fmu"]) as a, zipfile.ZipFile(again.path) as b:
         for n in ("modelDescription.xml", "sources/model.c", "sources/model.h", "sources/toy_plant_casadi.c"):
-            assert a.read(n) == b.read(n)
+            assert undated.sub(b"", a.read(n)) == undated.sub(b"", b.read(n))
+        assert b'generationDateAndTime="2023-11-14T22:13:20Z"' in b.read("modelDescription.xml")
+    # the GUID hashes the XML with placeholders for GUID and date; the DefaultExperiment is part of it
+    from robofmu.fmu.spec import make_spec
+
+    xa = make_spec(tb.toy_plant()).model_description_xml("{g}", [], 2, "d")
+    assert xa == make_spec(tb.toy_plant()).model_description_xml("{g}", [], 2, "d")
+    assert xa != make_spec(tb.toy_plant(), stop_time=10.0).model_description_xml("{g}", [], 2, "d")
     changed = build_fmu(tb.toy_plant(k=(4.0, 9.000001)), str(tmp_path / "changed.fmu"))
     assert changed.guid != first.guid
     assert re.fullmatch(r"\{[0-9a-f]{8}-[0-9a-f]{4}-5[0-9a-f]{3}-[89ab][0-9a-f]{3}-[0-9a-f]{12}\}", changed.guid)

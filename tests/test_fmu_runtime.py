@@ -122,14 +122,14 @@ def sc_set_errors(d):
         "unknown": ([99999], [1.0]),
         "nan_input": ([vr["tau[1]"]], [float("nan")]),
         "inf_input": ([vr["tau[2]"]], [float("inf")]),
-        "param_after_init": ([vr["k[1]"]], [5.0]),
+        "param_after_init": ([vr["m[1]"]], [5.0]),
         "mixed_atomic": ([vr["tau[1]"], vr["tau[2]"]], [7.0, float("-inf")]),
     }
     for key, (vrs, vals) in cases.items():
         cap.clear()
         out[key] = [_st(s.setReal, vrs, vals), cap.text()]
     out["tau_after"] = s.getReal([vr["tau[1]"], vr["tau[2]"]])
-    out["k_after"] = s.getReal([vr["k[1]"]])[0]
+    out["k_after"] = s.getReal([vr["m[1]"]])[0]
     cap.clear()
     out["get_unknown"] = [_st(s.getReal, [12345]), cap.text()]
     for key, (t, h) in {"h_zero": (0.0, 0.0), "h_neg": (0.0, -1e-3), "h_nan": (0.0, float("nan")),
@@ -143,9 +143,12 @@ def sc_set_errors(d):
     cap.clear()
     out["getInteger"] = [_st(s.getInteger, [0]), _st(s.getInteger, []), _st(s.setBoolean, [0], [True]),
                          _st(s.getString, [1])]
+    # supported now; the refused variants are checked in test_fmu_features.py / test_fmu_fuzz.py
     out["dirder"] = _st(s.getDirectionalDerivative, [vr["q[1]"]], [vr["tau[1]"]], [1.0])
-    out["inputder"] = _st(s.setRealInputDerivatives, [vr["tau[1]"]], [1], [1.0])
+    out["dirder_bad"] = _st(s.getDirectionalDerivative, [vr["tau[1]"]], [vr["tau[1]"]], [1.0])
+    out["inputder"] = _st(s.setRealInputDerivatives, [vr["tau[1]"]], [1], [0.0])
     out["outputder"] = _st(s.getRealOutputDerivatives, [vr["q[1]"]], [1])
+    out["outputder_bad"] = _st(s.getRealOutputDerivatives, [vr["q[1]"]], [2])
     from ctypes import c_double, c_int, c_void_p
 
     settime, enterevent = s.dll.fmi2SetTime, s.dll.fmi2EnterEventMode  # Model Exchange: raw calls
@@ -176,8 +179,13 @@ def sc_instantiate_errors(d):
                                           byref(cap.callbacks), 0, 0)
     out["wrong_guid_log"] = cap.text()
     cap.clear()
-    out["me"] = s.fmi2Instantiate(b"b", 0, md.guid.encode(), rl, byref(cap.callbacks), 0, 0)
+    me = s.fmi2Instantiate(b"b", 0, md.guid.encode(), rl, byref(cap.callbacks), 0, 0)
+    out["me"] = bool(me) or None
     out["me_log"] = cap.text()
+    s.fmi2FreeInstance(me)
+    cap.clear()
+    out["bad_type"] = s.fmi2Instantiate(b"b2", 7, md.guid.encode(), rl, byref(cap.callbacks), 0, 0)
+    out["bad_type_log"] = cap.text()
     cap.clear()
     out["null_callbacks"] = s.fmi2Instantiate(b"c", 1, md.guid.encode(), rl, None, 0, 0)
     nomem = fmi2CallbackFunctions()
@@ -211,6 +219,11 @@ def sc_logging(d):
     s.setDebugLogging(True, [])
     s.reset()
     out["all"] = sorted({c for _, c, _ in cap.messages})
+    cap.clear()
+    s.setDebugLogging(True, ["logCalls"])
+    s.setupExperiment(startTime=0.0)
+    out["calls"] = sorted({c for _, c, _ in cap.messages})
+    out["calls_text"] = cap.text()
     s.freeInstance()
     return out
 
@@ -373,10 +386,10 @@ def test_illegal_sets_and_steps(toys):
     assert r["unknown"][0] == 3 and "unknown value reference 99999" in r["unknown"][1]
     assert r["nan_input"][0] == 3 and "tau[1]: value nan is not finite; value not stored" in r["nan_input"][1]
     assert r["inf_input"][0] == 3 and "tau[2]: value inf is not finite" in r["inf_input"][1]
-    assert r["param_after_init"][0] == 3 and "k[1] is a fixed parameter" in r["param_after_init"][1]
+    assert r["param_after_init"][0] == 3 and "m[1] is a fixed parameter" in r["param_after_init"][1]
     assert "stepComplete" in r["param_after_init"][1]
     assert r["mixed_atomic"][0] == 3
-    assert r["tau_after"] == [0.0, 0.0] and r["k_after"] == 4.0  # nothing stored by rejected calls
+    assert r["tau_after"] == [0.0, 0.0] and r["k_after"] == 1.0  # nothing stored by rejected calls
     assert r["get_unknown"][0] == 3 and "fmi2GetReal: unknown value reference 12345" in r["get_unknown"][1]
     for k in ("h_zero", "h_neg", "h_nan"):
         assert r[k][0] == 3 and "communicationStepSize" in r[k][1] and "fmi2DoStep" in r[k][1], k
@@ -385,12 +398,14 @@ def test_illegal_sets_and_steps(toys):
     assert r["time_within_tol"] == 0 and r["continues"] == [0, 0]
     assert r["status_last"] == pytest.approx(2e-3 + 1e-12, abs=1e-15)
     assert r["getInteger"] == [3, 0, 3, 3]
-    assert r["dirder"] == 3 and r["inputder"] == 3 and r["outputder"] == 3
+    assert r["dirder"] == 0 and r["inputder"] == 0 and r["outputder"] == 0
+    assert r["dirder_bad"] == 3 and r["outputder_bad"] == 3
     assert r["me_settime"] == 3 and r["me_enterevent"] == 3 and r["status_dostep"] == 2 and r["cancel"] == 3
     log = r["unsupported_log"]
     for frag in ("fmi2GetInteger: unknown value reference 0: this FMU has no Integer variables",
-                 "fmi2GetDirectionalDerivative: not supported", "fmi2SetRealInputDerivatives",
-                 "fmi2GetRealOutputDerivatives", "fmi2SetTime: Model Exchange is not supported",
+                 "fmi2GetDirectionalDerivative: vUnknown_ref[0] = 13: Variable tau[1] is an input, not an unknown",
+                 "fmi2GetRealOutputDerivatives: Variable q[1]: derivative order 2 is not available",
+                 "fmi2SetTime: a Model Exchange function, called on a Co-Simulation instance",
                  "fmi2CancelStep: illegal call sequence"):
         assert frag in log, frag
 
@@ -399,7 +414,8 @@ def test_instantiate_errors(toys):
     r = run_scenario("sc_instantiate_errors", toys["plant"]["dir"])
     assert r["wrong_guid"] is None and "GUID mismatch" in r["wrong_guid_log"]
     assert "{00000000-0000-0000-0000-000000000000}" in r["wrong_guid_log"]
-    assert r["me"] is None and "supports only Co-Simulation" in r["me_log"]
+    assert r["me"] is not None and r["me_log"] == ""  # Model Exchange is provided too
+    assert r["bad_type"] is None and "supports fmi2ModelExchange (0) and fmi2CoSimulation (1)" in r["bad_type_log"]
     assert r["null_callbacks"] is None and r["no_alloc"] is None and "allocateMemory" in r["no_alloc_log"]
     assert r["null_name"] is None
     assert r["ok"] and r["null_component"] == 3
@@ -411,7 +427,9 @@ def test_logging_categories(toys):
     assert r["events"] and all(c == "logEvents" for _, c, _ in r["events"])
     assert any("fmi2Terminate: terminated" in m for _, _, m in r["events"])
     assert r["unknown_cat"][0] == 3 and 'unknown log category "logNonsense"' in r["unknown_cat"][1]
-    assert "logCalls" in r["all"] and "logEvents" in r["all"]
+    # loggingOn/setDebugLogging(true) without categories: everything but the per-call log
+    assert "logCalls" not in r["all"] and "logEvents" in r["all"]
+    assert r["calls"] == ["logCalls"] and "fmi2SetupExperiment: called in state instantiated" in r["calls_text"]
 
 
 def test_fmu_state_get_set_serialize_bit_identical(toys):
@@ -478,7 +496,12 @@ def test_verify_passes_on_toys(toys):
     for r in reports:
         assert r.ok, text
         assert r.bit_identical and r.max_err == 0.0
-        assert r.steps == 3 * 5 + 2000 and r.quantities["state"].compared == r.steps * toys_nx(r)
+        # 3 random cases x 5 steps + 2000 trajectory steps + 20 defaults steps + 5 input-derivative steps
+        assert r.steps == 3 * 5 + 2000 + 20 + 5 and r.quantities["state"].compared == (3 * 5 + 2000) * toys_nx(r)
+        assert r.quantities["defaults"].compared > 0
+        assert r.quantities["xml_start"].compared == {"toy_plant": 13 + 2, "toy_ctrl": 19 + 4}[r.model_identifier]
+        for q in ("me_deriv", "me_output", "step_du", "output_der", "jvp"):
+            assert r.quantities[q].compared > 0 and r.quantities[q].bit_identical, q
     assert "PASS" in text and "toy_ctrl" in text
 
 

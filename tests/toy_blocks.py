@@ -6,6 +6,12 @@ toy_plant(): 2-DOF coupled damped oscillator, x = [q, qdot], u = tau, y = [q, qd
 toy_controller(): PD + integral + a tiny adaptive "network" W (4x2 matrix state, W0 a matrix
              parameter), plus a first-order velocity observer; u = [q, qdot], y = [tau, diag];
              tau depends directly on q and qdot (feedthrough), diag[1] depends only on states.
+             `step` is explicit Euler (options name it, so input interpolation is exact per stage).
+toy_source(): no inputs; y = a sin(w t) + b (time only) and z = x with der(x) = y: a source whose
+             output derivatives are known exactly (a w cos(w t), and y).
+toy_filter(): a Model (codegen.model) with its own update equations (exponential Euler of a
+             first-order lag, 3 substeps), tunable gain, a display unit and author/version metadata.
+dc_motor(): examples/dc_motor.py compiled.
 """
 from __future__ import annotations
 
@@ -18,18 +24,21 @@ N = 2
 
 def toy_plant(name: str = "toy_plant", m=(1.0, 0.5), k=(4.0, 9.0), c=(0.3, 0.2), kc=1.5,
               dist_amp=0.05, dist_freq=2.0, q0=(0.3, -0.2), qd0=(0.0, 0.1), substeps: int = 2) -> Block:
-    states = [Signal("q", N, "rad", "joint angle"), Signal("qdot", N, "rad/s", "joint velocity")]
-    inputs = [Signal("tau", N, "N.m", "joint torque", start=(0.0, 0.0))]
-    outputs = [Signal("q", N, "rad", "joint angle"), Signal("qdot", N, "rad/s", "joint velocity"),
-               Signal("energy", 1, "J", "mechanical energy")]
+    states = [Signal("q", N, "rad", "joint angle", nominal=(1.0, 1.0)),
+              Signal("qdot", N, "rad/s", "joint velocity", nominal=(2.0, 4.0))]
+    inputs = [Signal("tau", N, "N.m", "joint torque", start=(0.0, 0.0), min=(-50.0, -50.0), max=(50.0, 50.0))]
+    outputs = [Signal("q", N, "rad", "joint angle", display_unit="deg"),
+               Signal("qdot", N, "rad/s", "joint velocity", display_unit="rpm"),
+               Signal("energy", 1, "J", "mechanical energy", min=(0.0,))]
+    pos = (0.0,) * N
     parameters = [
-        Signal("m", N, "kg.m2", "link inertia", start=tuple(m)),
-        Signal("k", N, "N.m/rad", "joint stiffness", start=tuple(k)),
-        Signal("c", N, "N.m.s/rad", "joint damping", start=tuple(c)),
-        Signal("kc", 1, "N.m/rad", "coupling stiffness", start=(kc,)),
-        Signal("dist_amp", 1, "N.m", "disturbance amplitude", start=(dist_amp,)),
-        Signal("dist_freq", 1, "rad/s", "disturbance frequency", start=(dist_freq,)),
-        Signal("q0", N, "rad", "initial joint angle", start=tuple(q0)),
+        Signal("m", N, "kg.m2", "link inertia", start=tuple(m), min=pos, nominal=(1.0, 1.0)),
+        Signal("k", N, "N.m/rad", "joint stiffness", start=tuple(k), min=pos, variability="tunable"),
+        Signal("c", N, "N.m.s/rad", "joint damping", start=tuple(c), min=pos, variability="tunable"),
+        Signal("kc", 1, "N.m/rad", "coupling stiffness", start=(kc,), variability="tunable"),
+        Signal("dist_amp", 1, "N.m", "disturbance amplitude", start=(dist_amp,), variability="tunable"),
+        Signal("dist_freq", 1, "rad/s", "disturbance frequency", start=(dist_freq,), variability="tunable"),
+        Signal("q0", N, "rad", "initial joint angle", start=tuple(q0), display_unit="deg"),
         Signal("qd0", N, "rad/s", "initial joint velocity", start=tuple(qd0)),
     ]
     t, h = ca.SX.sym("t"), ca.SX.sym("h")
@@ -68,7 +77,7 @@ def toy_plant(name: str = "toy_plant", m=(1.0, 0.5), k=(4.0, 9.0), c=(0.3, 0.2),
         output=ca.Function("output", [t, x, u, p], [y], ["t", "x", "u", "p"], ["y"]),
         deriv=ca.Function("deriv", [t, x, u, p], [xdot], ["t", "x", "u", "p"], ["xdot"]),
         step=ca.Function("step", [t, h, x, u, p], [xn], ["t", "h", "x", "u", "p"], ["x_next"]),
-        options={"substeps": substeps},
+        options={"substeps": substeps, "integrator": "rk4"},
     )
 
 
@@ -83,9 +92,9 @@ def toy_controller(name: str = "toy_ctrl", Kp=(20.0, 15.0), Kd=(4.0, 3.0), Ki=(2
               Signal("qdot", N, "rad/s", "measured joint velocity", start=(0.0, 0.0))]
     outputs = [Signal("tau", N, "N.m", "commanded torque"), Signal("diag", 2, "", "norm of W, observer error")]
     parameters = [
-        Signal("Kp", N, "N.m/rad", "proportional gain", start=tuple(Kp)),
-        Signal("Kd", N, "N.m.s/rad", "derivative gain", start=tuple(Kd)),
-        Signal("Ki", N, "N.m/(rad.s)", "integral gain", start=tuple(Ki)),
+        Signal("Kp", N, "N.m/rad", "proportional gain", start=tuple(Kp), variability="tunable"),
+        Signal("Kd", N, "N.m.s/rad", "derivative gain", start=tuple(Kd), variability="tunable"),
+        Signal("Ki", N, "N.m/(rad.s)", "integral gain", start=tuple(Ki), variability="tunable"),
         Signal("gamma", 1, "", "adaptation rate", start=(gamma,)),
         Signal("L", 1, "1/s", "observer gain", start=(L,)),
         Signal("qref_amp", N, "rad", "reference amplitude", start=tuple(qref_amp)),
@@ -126,8 +135,63 @@ def toy_controller(name: str = "toy_ctrl", Kp=(20.0, 15.0), Kd=(4.0, 3.0), Ki=(2
         output=ca.Function("output", [t, x, u, p], [y], ["t", "x", "u", "p"], ["y"]),
         deriv=ca.Function("deriv", [t, x, u, p], [xdot], ["t", "x", "u", "p"], ["xdot"]),
         step=ca.Function("step", [t, h, x, u, p], [x_next], ["t", "h", "x", "u", "p"], ["x_next"]),
-        options={"nh": nh},
+        options={"nh": nh, "integrator": "euler", "substeps": 1},
     )
+
+
+def toy_source(name: str = "toy_source", a=0.7, w=3.0, b=0.2) -> Block:
+    """y = a sin(w t) + b (no inputs), z = x with der(x) = y, x(0) = 0; RK4, 1 substep."""
+    from robofmu.codegen.integrators import rk4_step
+
+    t, h = ca.SX.sym("t"), ca.SX.sym("h")
+    x, u, p = ca.SX.sym("x", 1), ca.SX.sym("u", 0), ca.SX.sym("p", 3)
+    y = p[0] * ca.sin(p[1] * t) + p[2]
+    deriv = ca.Function("deriv", [t, x, u, p], [y], ["t", "x", "u", "p"], ["xdot"])
+    return Block(
+        name=name, description="time-only source and its integral",
+        states=[Signal("x", 1, "m", "integral of y")], inputs=[],
+        outputs=[Signal("y", 1, "m/s", "a sin(w t) + b"), Signal("z", 1, "m", "integral of y (the state)")],
+        parameters=[Signal("a", 1, "m/s", "amplitude", start=(a,), variability="tunable"),
+                    Signal("w", 1, "rad/s", "frequency", start=(w,)),
+                    Signal("b", 1, "m/s", "offset", start=(b,), variability="tunable")],
+        init=ca.Function("init", [p, u], [ca.DM.zeros(1)], ["p", "u"], ["x0"]),
+        output=ca.Function("output", [t, x, u, p], [ca.vertcat(y, x)], ["t", "x", "u", "p"], ["y"]),
+        deriv=deriv, step=rk4_step(deriv, 1, "step"), options={"integrator": "rk4", "substeps": 1},
+    )
+
+
+def toy_filter(name: str = "toy_filter", substeps: int = 3):
+    """A Model with update equations: y' = (K u - y)/T by exponential Euler per substep."""
+    from robofmu.codegen.model import Model
+
+    m = Model(name, "first-order lag, exponential Euler", integrator="rk4", substeps=1, author="robofmu tests",
+              version="2.1", license="MIT", copyright="(c) robofmu tests")
+    K = m.parameter("K", 2.0, unit="1", description="gain", tunable=True, min=0.0)
+    T = m.parameter("T", 0.05, unit="s", description="time constant", min=0.0)
+    u = m.input("u", 0.0, unit="rad", description="input angle", display_unit="deg")
+    y = m.state("y", 0.0, unit="rad", description="filtered angle")
+    m.der(y, (K * u - y) / T)
+    e = ca.exp(-m.step_size / T)
+    m.update(y, e * y + (1 - e) * K * u)
+    m.set_integrator("update", substeps, label="exponential Euler")
+    m.output("y", y, unit="rad", description="filtered angle", display_unit="deg")
+    m.output("dy", (K * u - y) / T, unit="rad/s", description="rate (direct feedthrough of u)")
+    return m.compile()
+
+
+def dc_motor() -> Block:
+    import os
+    import sys
+
+    ex = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "examples")
+    if ex not in sys.path:
+        sys.path.insert(0, ex)
+    from dc_motor import dc_motor as decl
+
+    return decl().compile()
+
+
+BLOCKS = {"plant": toy_plant, "ctrl": toy_controller, "source": toy_source, "filter": toy_filter, "dc": dc_motor}
 
 
 def perturbed(block: Block, kind: str = "step", rel: float = 1e-9) -> Block:
@@ -171,3 +235,24 @@ def built_toys(root: str) -> dict:
                     "result": res, "block": block}
     _BUILT[key] = out
     return out
+
+
+def built(root: str, tag: str, fmi_version: int = 2) -> dict:
+    """Build (once per process) the FMU of BLOCKS[tag] with -Werror into root; {"fmu", "dir", "result", "block"}."""
+    import os
+
+    from fmpy import extract
+
+    from robofmu.fmu.build import build_fmu
+
+    key = (os.path.abspath(root), tag, fmi_version)
+    if tag in ("plant", "ctrl") and fmi_version == 2:
+        return built_toys(root)[tag]
+    if key not in _BUILT:
+        block = BLOCKS[tag]()
+        stem = f"{block.name}_fmi{fmi_version}"
+        fmu = os.path.join(root, stem + ".fmu")
+        res = build_fmu(block, fmu, extra_cflags=["-Werror"], fmi_version=fmi_version)
+        _BUILT[key] = {"fmu": fmu, "dir": str(extract(fmu, unzipdir=os.path.join(root, stem + "_unzipped"))),
+                       "result": res, "block": block}
+    return _BUILT[key]

@@ -1,17 +1,20 @@
 /*
- * fmi2_wrapper.c - generic FMI 2.0 Co-Simulation wrapper of robofmu.
+ * fmi2_wrapper.c - generic FMI 2.0 wrapper of robofmu: Co-Simulation and Model Exchange.
  *
  * One hand-written file shared by every robofmu FMU.  The model itself is reached only
- * through robofmu_model.h (value-reference table, start values, rf_init/rf_output/rf_step),
- * implemented by the generated model.c of each FMU.
+ * through robofmu_model.h (value-reference tables, start values, rf_init/rf_output/rf_deriv/
+ * rf_step/... into the CasADi C), implemented by the generated model.c of each FMU; the
+ * evaluation logic shared with fmi3_wrapper.c is in rf_core.h.
  *
  * Design:
  *   - the allowed states of every FMI function are bit masks (MASK_fmi2...), checked in one
- *     place (rf_begin) which logs "<function>: illegal call sequence ..." with the state name;
+ *     place (RF_BEGIN) which logs "<function>: illegal call sequence ..." with the state name;
+ *     Co-Simulation-only and Model-Exchange-only functions also check the instance type;
  *   - every failure is logged with the function name, the variable (if any) and the reason;
  *   - memory only through the importer's allocateMemory/freeMemory; no mutable globals;
  *   - everything that defines the simulation state lives in rf_data_t, so that an FMU state
- *     (fmi2GetFMUstate) is a plain copy of it and serialization is header + raw bytes.
+ *     (fmi2GetFMUstate) is a plain copy of it and serialization is header + raw bytes;
+ *   - the per-call log (category logCalls) costs one flag test unless it was asked for by name.
  *
  * Usage errors (wrong state, bad argument, unknown value reference, illegal set) return
  * fmi2Error and leave the instance untouched; the FMI standard does not allow the importer
@@ -26,43 +29,50 @@
 #include <string.h>
 
 #include "fmi2Functions.h"
-#include "robofmu_model.h"
+#include "rf_core.h"
 
 /* ------------------------------------------------------------------------------------ */
-/* states of the FMI 2.0 Co-Simulation state machine, one bit each                       */
+/* states of the FMI 2.0 state machines (Co-Simulation and Model Exchange), one bit each */
 /* ------------------------------------------------------------------------------------ */
-#define RF_StartAndEnd        (1u << 0)
-#define RF_Instantiated       (1u << 1)
-#define RF_InitializationMode (1u << 2)
-#define RF_StepComplete       (1u << 3)
-#define RF_StepInProgress     (1u << 4)
-#define RF_StepFailed         (1u << 5)
-#define RF_StepCanceled       (1u << 6)
-#define RF_Terminated         (1u << 7)
-#define RF_Error              (1u << 8)
-#define RF_Fatal              (1u << 9)
-#define RF_N_STATES 10
+#define RF_StartAndEnd         (1u << 0)
+#define RF_Instantiated        (1u << 1)
+#define RF_InitializationMode  (1u << 2)
+#define RF_StepComplete        (1u << 3)
+#define RF_StepInProgress      (1u << 4)
+#define RF_StepFailed          (1u << 5)
+#define RF_StepCanceled        (1u << 6)
+#define RF_Terminated          (1u << 7)
+#define RF_Error               (1u << 8)
+#define RF_Fatal               (1u << 9)
+#define RF_EventMode           (1u << 10)
+#define RF_ContinuousTimeMode  (1u << 11)
+#define RF_N_STATES 12
 
 static const char *const rf_state_names[RF_N_STATES] = {
-    "startAndEnd", "instantiated", "initializationMode", "stepComplete", "stepInProgress",
-    "stepFailed",  "stepCanceled", "terminated",         "error",        "fatal"};
+    "startAndEnd", "instantiated", "initializationMode", "stepComplete", "stepInProgress", "stepFailed",
+    "stepCanceled", "terminated", "error", "fatal", "eventMode", "continuousTimeMode"};
 
-/* allowed states per function (FMI 2.0.x, section 4.2.4, Co-Simulation state machine) */
-#define MASK_fmi2SetDebugLogging (RF_Instantiated | RF_InitializationMode | RF_StepComplete | RF_StepInProgress \
-                                  | RF_StepFailed | RF_StepCanceled | RF_Terminated | RF_Error)
-#define MASK_fmi2FreeInstance (RF_Instantiated | RF_InitializationMode | RF_StepComplete | RF_StepFailed \
-                               | RF_StepCanceled | RF_Terminated | RF_Error)
+/* states a Co-Simulation / Model Exchange instance can be in */
+#define RF_CS_STATES (RF_Instantiated | RF_InitializationMode | RF_StepComplete | RF_StepInProgress | RF_StepFailed \
+                      | RF_StepCanceled | RF_Terminated | RF_Error)
+#define RF_ME_STATES (RF_Instantiated | RF_InitializationMode | RF_EventMode | RF_ContinuousTimeMode | RF_Terminated \
+                      | RF_Error)
+
+/* allowed states per function (FMI 2.0.x, sections 3.2.3 and 4.2.4) */
+#define MASK_fmi2SetDebugLogging (RF_CS_STATES | RF_ME_STATES)
+#define MASK_fmi2FreeInstance ((RF_CS_STATES | RF_ME_STATES) & ~RF_StepInProgress)
 #define MASK_fmi2SetupExperiment RF_Instantiated
 #define MASK_fmi2EnterInitializationMode RF_Instantiated
 #define MASK_fmi2ExitInitializationMode RF_InitializationMode
-#define MASK_fmi2Terminate (RF_StepComplete | RF_StepFailed)
+#define MASK_fmi2Terminate (RF_StepComplete | RF_StepFailed | RF_EventMode | RF_ContinuousTimeMode)
 #define MASK_fmi2Reset MASK_fmi2FreeInstance
-#define MASK_fmi2GetReal (RF_InitializationMode | RF_StepComplete | RF_StepFailed | RF_StepCanceled \
-                          | RF_Terminated | RF_Error)
+#define MASK_fmi2GetReal (RF_InitializationMode | RF_StepComplete | RF_StepFailed | RF_StepCanceled | RF_Terminated \
+                          | RF_Error | RF_EventMode | RF_ContinuousTimeMode)
 #define MASK_fmi2GetInteger MASK_fmi2GetReal
 #define MASK_fmi2GetBoolean MASK_fmi2GetReal
 #define MASK_fmi2GetString MASK_fmi2GetReal
-#define MASK_fmi2SetReal (RF_Instantiated | RF_InitializationMode | RF_StepComplete)
+#define MASK_fmi2SetReal (RF_Instantiated | RF_InitializationMode | RF_StepComplete | RF_EventMode \
+                          | RF_ContinuousTimeMode)
 #define MASK_fmi2SetInteger MASK_fmi2SetReal
 #define MASK_fmi2SetBoolean MASK_fmi2SetReal
 #define MASK_fmi2SetString MASK_fmi2SetReal
@@ -73,6 +83,7 @@ static const char *const rf_state_names[RF_N_STATES] = {
 #define MASK_fmi2SerializeFMUstate MASK_fmi2FreeInstance
 #define MASK_fmi2DeSerializeFMUstate MASK_fmi2FreeInstance
 #define MASK_fmi2GetDirectionalDerivative MASK_fmi2GetReal
+/* Co-Simulation */
 #define MASK_fmi2SetRealInputDerivatives (RF_Instantiated | RF_InitializationMode | RF_StepComplete)
 #define MASK_fmi2GetRealOutputDerivatives (RF_StepComplete | RF_StepFailed | RF_StepCanceled | RF_Terminated \
                                            | RF_Error)
@@ -83,6 +94,18 @@ static const char *const rf_state_names[RF_N_STATES] = {
 #define MASK_fmi2GetIntegerStatus MASK_fmi2GetStatus
 #define MASK_fmi2GetBooleanStatus MASK_fmi2GetStatus
 #define MASK_fmi2GetStringStatus MASK_fmi2GetStatus
+/* Model Exchange */
+#define MASK_fmi2EnterEventMode (RF_EventMode | RF_ContinuousTimeMode)
+#define MASK_fmi2NewDiscreteStates RF_EventMode
+#define MASK_fmi2EnterContinuousTimeMode RF_EventMode
+#define MASK_fmi2CompletedIntegratorStep RF_ContinuousTimeMode
+#define MASK_fmi2SetTime (RF_EventMode | RF_ContinuousTimeMode)
+#define MASK_fmi2SetContinuousStates RF_ContinuousTimeMode
+#define MASK_fmi2GetEventIndicators (RF_InitializationMode | RF_EventMode | RF_ContinuousTimeMode | RF_Terminated \
+                                     | RF_Error)
+#define MASK_fmi2GetContinuousStates MASK_fmi2GetEventIndicators
+#define MASK_fmi2GetDerivatives MASK_fmi2GetEventIndicators
+#define MASK_fmi2GetNominalsOfContinuousStates (RF_Instantiated | MASK_fmi2GetEventIndicators)
 
 /* ------------------------------------------------------------------------------------ */
 /* log categories (the same list is declared in modelDescription.xml by robofmu.fmu.spec) */
@@ -94,6 +117,9 @@ static const char *const rf_state_names[RF_N_STATES] = {
 #define RF_LOG_ERROR    (1u << 4)
 #define RF_LOG_FATAL    (1u << 5)
 #define RF_LOG_ALL      (RF_LOG_EVENTS | RF_LOG_CALLS | RF_LOG_WARNING | RF_LOG_DISCARD | RF_LOG_ERROR | RF_LOG_FATAL)
+/* loggingOn = true (and fmi2SetDebugLogging(true) without categories): everything but the
+ * per-call log, which is only switched on by naming logCalls (or logAll) */
+#define RF_LOG_DEBUG    (RF_LOG_ALL & ~RF_LOG_CALLS)
 /* logged even when debug logging is off: status messages; errors can never be switched off */
 #define RF_LOG_DEFAULT  (RF_LOG_WARNING | RF_LOG_DISCARD | RF_LOG_ERROR | RF_LOG_FATAL)
 #define RF_LOG_ALWAYS   (RF_LOG_ERROR | RF_LOG_FATAL)
@@ -110,24 +136,6 @@ static const unsigned int rf_category_bits[RF_N_CATEGORIES] = {
 /* instance data                                                                        */
 /* ------------------------------------------------------------------------------------ */
 
-/* everything that an FMU state (fmi2GetFMUstate) captures */
-typedef struct {
-    double x[RF_ALLOC(RF_NX)];
-    double u[RF_ALLOC(RF_NU)];
-    double p[RF_ALLOC(RF_NP)];
-    double y[RF_ALLOC(RF_NY)];
-    double time;                 /* current communication point */
-    double start_time;
-    double stop_time;
-    double last_successful_time; /* end of the last successful communication step */
-    unsigned int machine_state;  /* one RF_... bit */
-    int stop_time_defined;
-    int x_dirty;                 /* initializationMode: x must be recomputed from init(p, u) */
-    int y_dirty;                 /* y must be recomputed from output(t, x, u, p) before a get */
-    int terminated;              /* value of fmi2GetBooleanStatus(fmi2Terminated) */
-    int pad_;
-} rf_data_t;
-
 #define RF_INSTANCE_MAGIC 0x52464d49u /* "RFMI" */
 #define RF_FMUSTATE_MAGIC 0x52464d53u /* "RFMS" */
 
@@ -141,8 +149,8 @@ typedef struct {
     unsigned int magic;
     unsigned int log_mask;
     rf_data_t d;
-    rf_work_t work;                  /* CasADi work area (scratch, not part of the FMU state) */
-    double x_next[RF_ALLOC(RF_NX)];  /* scratch for fmi2DoStep */
+    rf_work_t work;  /* CasADi work area (scratch, not part of the FMU state) */
+    rf_scratch_t s;  /* scratch vectors */
     fmi2CallbackLogger logger;
     fmi2CallbackAllocateMemory allocate_memory;
     fmi2CallbackFreeMemory free_memory;
@@ -162,7 +170,7 @@ static const char *rf_category_name(unsigned int bit) {
     return "logAll";
 }
 
-static unsigned int rf_status_category(fmi2Status status) {
+static unsigned int rf_status_category(int status) {
     switch (status) {
     case fmi2Warning: return RF_LOG_WARNING;
     case fmi2Discard: return RF_LOG_DISCARD;
@@ -190,12 +198,6 @@ static void rf_emit(fmi2CallbackLogger logger, fmi2ComponentEnvironment env, fmi
     logger(env, name ? name : "", status, rf_category_name(category), escaped);
 }
 
-#if defined(__GNUC__)
-#define RF_PRINTF(a, b) __attribute__((format(printf, a, b)))
-#else
-#define RF_PRINTF(a, b)
-#endif
-
 /* log through an instance; category 0 means "the category of the status" */
 static void rf_log(const rf_instance_t *S, fmi2Status status, unsigned int category, const char *fname,
                    const char *fmt, ...) RF_PRINTF(5, 6);
@@ -210,6 +212,21 @@ static void rf_log(const rf_instance_t *S, fmi2Status status, unsigned int categ
     va_end(ap);
 }
 
+/* the core's logger (rf_core.h) */
+static void rf_core_log(const rf_instance_t *S, int status, const char *fname, const char *fmt, ...) RF_PRINTF(4, 5);
+static void rf_core_log(const rf_instance_t *S, int status, const char *fname, const char *fmt, ...) {
+    va_list ap;
+    unsigned int category = rf_status_category(status);
+    if (!S || !S->logger) return;
+    if (!(S->log_mask & category) && !(category & RF_LOG_ALWAYS)) return;
+    va_start(ap, fmt);
+    rf_emit(S->logger, S->environment, S->instance_name, (fmi2Status)status, category, fname, fmt, ap);
+    va_end(ap);
+}
+
+#define RF_CORE_FUNCTIONS
+#include "rf_core.h"
+
 /* log before an instance exists (fmi2Instantiate) */
 static void rf_log_cb(const fmi2CallbackFunctions *cb, fmi2String name, fmi2Status status, const char *fname,
                       const char *fmt, ...) RF_PRINTF(5, 6);
@@ -222,7 +239,7 @@ static void rf_log_cb(const fmi2CallbackFunctions *cb, fmi2String name, fmi2Stat
     va_end(ap);
 }
 
-#define RF_ERROR(fname, ...) rf_log(S, fmi2Error, RF_LOG_ERROR, fname, __VA_ARGS__)
+#define RF_ERR(fname, ...) rf_log(S, fmi2Error, RF_LOG_ERROR, fname, __VA_ARGS__)
 
 static const char *rf_state_name(unsigned int state) {
     int i;
@@ -232,8 +249,9 @@ static const char *rf_state_name(unsigned int state) {
     return "unknown";
 }
 
-static const char *rf_causality_name(int causality) {
-    switch (causality) {
+static const char *rf_kind_name(const rf_var_t *v) {
+    if (v->array == RF_ARRAY_D) return "a state derivative";
+    switch (v->causality) {
     case RF_CAUSALITY_PARAMETER: return "a parameter";
     case RF_CAUSALITY_INPUT: return "an input";
     case RF_CAUSALITY_OUTPUT: return "an output";
@@ -241,11 +259,13 @@ static const char *rf_causality_name(int causality) {
     }
 }
 
+static const char *rf_type_name(int type) { return type == RF_TYPE_CS ? "Co-Simulation" : "Model Exchange"; }
+
 /* worst status of a sequence of calls; leave at the first error */
 #define CALL(expr)                                                                                         \
     do {                                                                                                   \
-        fmi2Status s_ = (expr);                                                                            \
-        if (s_ > status) status = s_;                                                                      \
+        int s_ = (expr);                                                                                   \
+        if (s_ > (int)status) status = (fmi2Status)s_;                                                     \
         if (status > fmi2Warning) goto END;                                                                \
     } while (0)
 
@@ -255,12 +275,12 @@ static const char *rf_causality_name(int causality) {
 
 static int rf_valid(const rf_instance_t *S) { return S != NULL && S->magic == RF_INSTANCE_MAGIC; }
 
-static int rf_allowed(const rf_instance_t *S, unsigned int mask, const char *fname) {
-    char allowed[256];
+static void rf_illegal(const rf_instance_t *S, unsigned int mask, const char *fname) {
+    char allowed[320];
     size_t k = 0;
     int i;
-    if (S->d.machine_state & mask) return 1;
     allowed[0] = '\0';
+    mask &= S->d.fmu_type == RF_TYPE_CS ? RF_CS_STATES : RF_ME_STATES;
     for (i = 0; i < RF_N_STATES; i++) {
         if (mask & (1u << i)) {
             int n = snprintf(allowed + k, sizeof allowed - k, "%s%s", k ? ", " : "", rf_state_names[i]);
@@ -268,83 +288,46 @@ static int rf_allowed(const rf_instance_t *S, unsigned int mask, const char *fna
             k += (size_t)n;
         }
     }
-    RF_ERROR(fname, "illegal call sequence: called in state %s, allowed only in state(s) %s",
+    RF_ERR(fname, "illegal call sequence: called in state %s, allowed only in state(s) %s",
              rf_state_name(S->d.machine_state), allowed);
-    return 0;
 }
 
-/* begin every instance function: NULL/garbage instance -> fmi2Error (nothing to log to) */
+static void rf_log_call(const rf_instance_t *S, const char *fname) {
+    rf_log(S, fmi2OK, RF_LOG_CALLS, fname, "called in state %s", rf_state_name(S->d.machine_state));
+}
+
+/* begin every instance function: NULL/garbage instance -> fmi2Error (nothing to log to);
+ * the per-call log costs one flag test when not asked for */
 #define RF_BEGIN(fname)                                                                                    \
     rf_instance_t *S = (rf_instance_t *)c;                                                                 \
     if (!rf_valid(S)) return fmi2Error;                                                                    \
-    rf_log(S, fmi2OK, RF_LOG_CALLS, #fname, "called in state %s", rf_state_name(S->d.machine_state));    \
-    if (!rf_allowed(S, MASK_##fname, #fname)) return fmi2Error
+    if (S->log_mask & RF_LOG_CALLS) rf_log_call(S, #fname);                                               \
+    if (!(S->d.machine_state & (MASK_##fname))) {                                                          \
+        rf_illegal(S, MASK_##fname, #fname);                                                               \
+        return fmi2Error;                                                                                  \
+    }
 
-/* ------------------------------------------------------------------------------------ */
-/* model evaluation                                                                     */
-/* ------------------------------------------------------------------------------------ */
+/* functions of one interface type only: checked before the state */
+#define RF_BEGIN_TYPE(fname, type)                                                                         \
+    rf_instance_t *S = (rf_instance_t *)c;                                                                 \
+    if (!rf_valid(S)) return fmi2Error;                                                                    \
+    if (S->log_mask & RF_LOG_CALLS) rf_log_call(S, #fname);                                               \
+    if (S->d.fmu_type != (type)) {                                                                         \
+        RF_ERR(#fname, "a %s function, called on a %s instance (fmi2Instantiate with fmuType = %s)",      \
+                 rf_type_name(type), rf_type_name(S->d.fmu_type),                                          \
+                 S->d.fmu_type == RF_TYPE_CS ? "fmi2CoSimulation" : "fmi2ModelExchange");                  \
+        return fmi2Error;                                                                                  \
+    }                                                                                                      \
+    if (!(S->d.machine_state & (MASK_##fname))) {                                                          \
+        rf_illegal(S, MASK_##fname, #fname);                                                               \
+        return fmi2Error;                                                                                  \
+    }
+#define RF_BEGIN_CS(fname) RF_BEGIN_TYPE(fname, RF_TYPE_CS)
+#define RF_BEGIN_ME(fname) RF_BEGIN_TYPE(fname, RF_TYPE_ME)
 
-static void rf_set_start_values(rf_instance_t *S) {
-    memset(&S->d, 0, sizeof S->d);
-    if (RF_NU > 0) memcpy(S->d.u, rf_u_start, sizeof(double) * (size_t)RF_NU);
-    if (RF_NP > 0) memcpy(S->d.p, rf_p_start, sizeof(double) * (size_t)RF_NP);
+static void rf_set_start_values(rf_instance_t *S, int fmu_type) {
+    rf_core_start_values(&S->d, fmu_type);
     S->d.machine_state = RF_Instantiated;
-    S->d.x_dirty = 1;
-    S->d.y_dirty = 1;
-}
-
-static const char *rf_var_name(int array, int index) {
-    int vr;
-    for (vr = 0; vr < RF_NVARS; vr++) {
-        if (rf_vars[vr].array == array && rf_vars[vr].index == index) return rf_vars[vr].name;
-    }
-    return "?";
-}
-
-static int rf_first_nonfinite(const double *v, int n) {
-    int i;
-    for (i = 0; i < n; i++) {
-        if (!isfinite(v[i])) return i;
-    }
-    return -1;
-}
-
-/* in initializationMode the state follows init(p, u) */
-static fmi2Status rf_ensure_x(rf_instance_t *S, const char *fname) {
-    int bad;
-    if (!(S->d.machine_state & RF_InitializationMode) || !S->d.x_dirty) return fmi2OK;
-    if (rf_init(&S->work, S->d.p, S->d.u, S->d.x) != 0) {
-        RF_ERROR(fname, "the model's init function failed");
-        return fmi2Error;
-    }
-    bad = rf_first_nonfinite(S->d.x, RF_NX);
-    if (bad >= 0) {
-        RF_ERROR(fname, "init(p, u) gives a non-finite initial state %s = %g; check the parameters",
-                 rf_var_name(RF_ARRAY_X, bad), S->d.x[bad]);
-        return fmi2Error;
-    }
-    S->d.x_dirty = 0;
-    S->d.y_dirty = 1;
-    return fmi2OK;
-}
-
-static fmi2Status rf_ensure_y(rf_instance_t *S, const char *fname) {
-    fmi2Status status = fmi2OK;
-    int bad;
-    CALL(rf_ensure_x(S, fname));
-    if (!S->d.y_dirty) return fmi2OK;
-    if (rf_output(&S->work, S->d.time, S->d.x, S->d.u, S->d.p, S->d.y) != 0) {
-        RF_ERROR(fname, "the model's output function failed");
-        return fmi2Error;
-    }
-    S->d.y_dirty = 0;
-    bad = rf_first_nonfinite(S->d.y, RF_NY);
-    if (bad >= 0) {
-        rf_log(S, fmi2Warning, 0, fname, "output %s = %g is not finite", rf_var_name(RF_ARRAY_Y, bad), S->d.y[bad]);
-        status = fmi2Warning;
-    }
-END:
-    return status;
 }
 
 /* ------------------------------------------------------------------------------------ */
@@ -370,13 +353,13 @@ fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t nC
     unsigned int mask = 0;
     RF_BEGIN(fmi2SetDebugLogging);
     if (nCategories > 0 && !categories) {
-        RF_ERROR("fmi2SetDebugLogging", "categories[] is NULL but nCategories = %lu", (unsigned long)nCategories);
+        RF_ERR("fmi2SetDebugLogging", "categories[] is NULL but nCategories = %lu", (unsigned long)nCategories);
         return fmi2Error;
     }
     for (i = 0; i < nCategories; i++) {
         int k = rf_category_index(categories[i]);
         if (k < 0) {
-            RF_ERROR("fmi2SetDebugLogging",
+            RF_ERR("fmi2SetDebugLogging",
                      "unknown log category \"%s\" (known: logEvents, logCalls, logStatusWarning, logStatusDiscard, "
                      "logStatusError, logStatusFatal, logAll); logging unchanged",
                      categories[i] ? categories[i] : "(null)");
@@ -385,9 +368,9 @@ fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t nC
         mask |= rf_category_bits[k];
     }
     if (!loggingOn) {
-        S->log_mask = RF_LOG_DEFAULT;
+        S->log_mask = nCategories == 0 ? RF_LOG_DEFAULT : ((S->log_mask & ~mask) | RF_LOG_ALWAYS);
     } else if (nCategories == 0) {
-        S->log_mask = RF_LOG_ALL;
+        S->log_mask = RF_LOG_DEBUG;
     } else {
         S->log_mask = mask | RF_LOG_ALWAYS;
     }
@@ -417,10 +400,10 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
                   functions->freeMemory ? "" : "freeMemory = NULL");
         return NULL;
     }
-    if (fmuType != fmi2CoSimulation) {
+    if (fmuType != fmi2CoSimulation && fmuType != fmi2ModelExchange) {
         rf_log_cb(functions, instanceName, fmi2Error, "fmi2Instantiate",
-                  "fmuType = %d: model %s supports only Co-Simulation (fmi2CoSimulation = %d), not Model Exchange",
-                  (int)fmuType, RF_MODEL_IDENTIFIER_STR, (int)fmi2CoSimulation);
+                  "fmuType = %d: model %s supports fmi2ModelExchange (%d) and fmi2CoSimulation (%d)",
+                  (int)fmuType, RF_MODEL_IDENTIFIER_STR, (int)fmi2ModelExchange, (int)fmi2CoSimulation);
         return NULL;
     }
     if (!fmuGUID || strcmp(fmuGUID, RF_GUID) != 0) {
@@ -448,11 +431,12 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     S->allocate_memory = functions->allocateMemory;
     S->free_memory = functions->freeMemory;
     S->environment = functions->componentEnvironment;
-    S->log_mask = loggingOn ? RF_LOG_ALL : RF_LOG_DEFAULT;
+    S->log_mask = loggingOn ? RF_LOG_DEBUG : RF_LOG_DEFAULT;
     S->magic = RF_INSTANCE_MAGIC;
-    rf_set_start_values(S);
-    rf_log(S, fmi2OK, RF_LOG_EVENTS, "fmi2Instantiate", "instantiated %s (GUID %s, %d states, %d inputs, %d parameters, "
-           "%d outputs)", RF_MODEL_IDENTIFIER_STR, RF_GUID, RF_NX, RF_NU, RF_NP, RF_NY);
+    rf_set_start_values(S, fmuType == fmi2CoSimulation ? RF_TYPE_CS : RF_TYPE_ME);
+    rf_log(S, fmi2OK, RF_LOG_EVENTS, "fmi2Instantiate", "instantiated %s for %s (GUID %s, %d states, %d inputs, "
+           "%d parameters, %d outputs)", RF_MODEL_IDENTIFIER_STR, rf_type_name(S->d.fmu_type), RF_GUID, RF_NX, RF_NU,
+           RF_NP, RF_NY);
     return (fmi2Component)S;
 }
 
@@ -480,11 +464,11 @@ fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean toleranceDefined, fm
     (void)toleranceDefined; /* the step is a fixed integration scheme: no tolerance control */
     (void)tolerance;
     if (!isfinite(startTime)) {
-        RF_ERROR("fmi2SetupExperiment", "startTime = %g is not finite", startTime);
+        RF_ERR("fmi2SetupExperiment", "startTime = %g is not finite", startTime);
         return fmi2Error;
     }
     if (stopTimeDefined && !(stopTime >= startTime)) {
-        RF_ERROR("fmi2SetupExperiment", "stopTime = %g is before startTime = %g", stopTime, startTime);
+        RF_ERR("fmi2SetupExperiment", "stopTime = %g is before startTime = %g", stopTime, startTime);
         return fmi2Error;
     }
     S->d.start_time = startTime;
@@ -492,7 +476,7 @@ fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean toleranceDefined, fm
     S->d.last_successful_time = startTime;
     S->d.stop_time_defined = stopTimeDefined ? 1 : 0;
     S->d.stop_time = stopTimeDefined ? stopTime : 0.0;
-    S->d.y_dirty = 1;
+    rf_core_touch(&S->d);
     return fmi2OK;
 }
 
@@ -500,7 +484,7 @@ fmi2Status fmi2EnterInitializationMode(fmi2Component c) {
     RF_BEGIN(fmi2EnterInitializationMode);
     S->d.machine_state = RF_InitializationMode;
     S->d.x_dirty = 1;
-    S->d.y_dirty = 1;
+    rf_core_touch(&S->d);
     rf_log(S, fmi2OK, RF_LOG_EVENTS, "fmi2EnterInitializationMode", "entered initializationMode at t = %.17g",
            S->d.time);
     return fmi2OK;
@@ -511,12 +495,12 @@ fmi2Status fmi2ExitInitializationMode(fmi2Component c) {
     RF_BEGIN(fmi2ExitInitializationMode);
     S->d.x_dirty = 1; /* x = init(p, u) with the final parameters and inputs */
     CALL(rf_ensure_x(S, "fmi2ExitInitializationMode"));
-    S->d.machine_state = RF_StepComplete;
+    S->d.machine_state = S->d.fmu_type == RF_TYPE_CS ? RF_StepComplete : RF_EventMode;
     S->d.last_successful_time = S->d.time;
     S->d.terminated = 0;
-    S->d.y_dirty = 1;
-    rf_log(S, fmi2OK, RF_LOG_EVENTS, "fmi2ExitInitializationMode", "initial state computed, stepComplete at t = %.17g",
-           S->d.time);
+    rf_core_touch(&S->d);
+    rf_log(S, fmi2OK, RF_LOG_EVENTS, "fmi2ExitInitializationMode", "initial state computed, %s at t = %.17g",
+           rf_state_name(S->d.machine_state), S->d.time);
 END:
     return status;
 }
@@ -530,7 +514,7 @@ fmi2Status fmi2Terminate(fmi2Component c) {
 
 fmi2Status fmi2Reset(fmi2Component c) {
     RF_BEGIN(fmi2Reset);
-    rf_set_start_values(S);
+    rf_set_start_values(S, S->d.fmu_type);
     rf_log(S, fmi2OK, RF_LOG_EVENTS, "fmi2Reset", "reset to instantiated with start values");
     return fmi2OK;
 }
@@ -544,12 +528,12 @@ static fmi2Status rf_check_vrs(rf_instance_t *S, const char *fname, const fmi2Va
     size_t i;
     if (nvr == 0) return fmi2OK;
     if (!vr || !value) {
-        RF_ERROR(fname, "%s is NULL but nvr = %lu", vr ? "value[]" : "vr[]", (unsigned long)nvr);
+        RF_ERR(fname, "%s is NULL but nvr = %lu", vr ? "value[]" : "vr[]", (unsigned long)nvr);
         return fmi2Error;
     }
     for (i = 0; i < nvr; i++) {
         if (vr[i] >= (fmi2ValueReference)RF_NVARS) {
-            RF_ERROR(fname, "unknown value reference %u (vr[%lu]); this FMU has Real variables 0..%d", vr[i],
+            RF_ERR(fname, "unknown value reference %u (vr[%lu]); this FMU has Real variables 0..%d", vr[i],
                      (unsigned long)i, RF_NVARS - 1);
             return fmi2Error;
         }
@@ -564,21 +548,37 @@ fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
     CALL(rf_check_vrs(S, "fmi2GetReal", vr, nvr, value));
     for (i = 0; i < nvr; i++) {
         const rf_var_t *v = &rf_vars[vr[i]];
-        switch (v->array) {
-        case RF_ARRAY_X:
-            CALL(rf_ensure_x(S, "fmi2GetReal"));
-            value[i] = S->d.x[v->index];
-            break;
-        case RF_ARRAY_U: value[i] = S->d.u[v->index]; break;
-        case RF_ARRAY_P: value[i] = S->d.p[v->index]; break;
-        default:
-            CALL(rf_ensure_y(S, "fmi2GetReal"));
-            value[i] = S->d.y[v->index];
-            break;
-        }
+        CALL(rf_core_get(S, "fmi2GetReal", v->array, v->index, &value[i]));
     }
 END:
     return status;
+}
+
+/* may variable v be set in the current state?  logs the reason if not */
+static int rf_settable(rf_instance_t *S, const rf_var_t *v, const char *fname) {
+    unsigned int st = S->d.machine_state;
+    int before_init = (st & (RF_Instantiated | RF_InitializationMode)) != 0;
+    if (v->causality == RF_CAUSALITY_INPUT) return 1;
+    if (v->causality == RF_CAUSALITY_PARAMETER) {
+        if (before_init) return 1;
+        if (v->variability == RF_VARIABILITY_FIXED) {
+            RF_ERR(fname, "Variable %s is a fixed parameter and cannot be set in state %s (only in instantiated or "
+                     "initializationMode)", v->name, rf_state_name(st));
+            return 0;
+        }
+        if (st & (RF_StepComplete | RF_EventMode)) return 1;
+        RF_ERR(fname, "Variable %s is a tunable parameter and cannot be set in state %s (only in instantiated, "
+                 "initializationMode, stepComplete or eventMode)", v->name, rf_state_name(st));
+        return 0;
+    }
+    if (v->array == RF_ARRAY_X && (st & RF_ContinuousTimeMode)) return 1; /* a continuous state, FMI 2.0.1 rule 5 */
+    if (v->array == RF_ARRAY_X && S->d.fmu_type == RF_TYPE_ME) {
+        RF_ERR(fname, "Variable %s is a continuous state and can be set only in continuousTimeMode (state is %s)",
+                 v->name, rf_state_name(st));
+        return 0;
+    }
+    RF_ERR(fname, "Variable %s is %s and cannot be set", v->name, rf_kind_name(v));
+    return 0;
 }
 
 fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Real value[]) {
@@ -591,31 +591,22 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
     /* check everything first: a rejected call stores nothing */
     for (i = 0; i < nvr; i++) {
         const rf_var_t *v = &rf_vars[vr[i]];
-        if (v->causality != RF_CAUSALITY_PARAMETER && v->causality != RF_CAUSALITY_INPUT) {
-            RF_ERROR("fmi2SetReal", "Variable %s is %s and cannot be set", v->name, rf_causality_name(v->causality));
-            return fmi2Error;
-        }
-        if (v->causality == RF_CAUSALITY_PARAMETER && v->variability == RF_VARIABILITY_FIXED && !before_init) {
-            RF_ERROR("fmi2SetReal",
-                     "Variable %s is a fixed parameter and cannot be set in state %s (only in instantiated or "
-                     "initializationMode)", v->name, rf_state_name(S->d.machine_state));
-            return fmi2Error;
-        }
+        if (!rf_settable(S, v, "fmi2SetReal")) return fmi2Error;
         if (!isfinite(value[i])) {
-            RF_ERROR("fmi2SetReal", "Variable %s: value %g is not finite; value not stored", v->name, value[i]);
+            RF_ERR("fmi2SetReal", "Variable %s: value %g is not finite; value not stored", v->name, value[i]);
             return fmi2Error;
         }
     }
     for (i = 0; i < nvr; i++) {
         const rf_var_t *v = &rf_vars[vr[i]];
-        if (v->array == RF_ARRAY_U) {
-            S->d.u[v->index] = value[i];
-        } else {
-            S->d.p[v->index] = value[i];
+        switch (v->array) {
+        case RF_ARRAY_U: S->d.u[v->index] = value[i]; break;
+        case RF_ARRAY_P: S->d.p[v->index] = value[i]; break;
+        default: S->d.x[v->index] = value[i]; break;
         }
     }
     if (nvr > 0) {
-        S->d.y_dirty = 1;
+        rf_core_touch(&S->d);
         if (before_init) S->d.x_dirty = 1;
     }
 END:
@@ -626,7 +617,7 @@ END:
 static fmi2Status rf_no_vars(rf_instance_t *S, const char *fname, const char *type, const fmi2ValueReference vr[],
                              size_t nvr) {
     if (nvr == 0) return fmi2OK;
-    RF_ERROR(fname, "unknown value reference %u: this FMU has no %s variables", vr ? vr[0] : 0u, type);
+    RF_ERR(fname, "unknown value reference %u: this FMU has no %s variables", vr ? vr[0] : 0u, type);
     return fmi2Error;
 }
 
@@ -673,11 +664,11 @@ fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t 
 static rf_fmustate_t *rf_as_state(rf_instance_t *S, const char *fname, fmi2FMUstate FMUstate) {
     rf_fmustate_t *st = (rf_fmustate_t *)FMUstate;
     if (!st) {
-        RF_ERROR(fname, "FMUstate is NULL");
+        RF_ERR(fname, "FMUstate is NULL");
         return NULL;
     }
     if (st->magic != RF_FMUSTATE_MAGIC) {
-        RF_ERROR(fname, "FMUstate was not created by this FMU (or was already freed)");
+        RF_ERR(fname, "FMUstate was not created by this FMU (or was already freed)");
         return NULL;
     }
     return st;
@@ -685,11 +676,26 @@ static rf_fmustate_t *rf_as_state(rf_instance_t *S, const char *fname, fmi2FMUst
 
 static int rf_is_single_state(unsigned int s) { return s != 0 && (s & (s - 1)) == 0 && s < (1u << RF_N_STATES); }
 
+/* is `d` a state this instance may take (same interface type, a state that type has)? */
+static int rf_state_fits(rf_instance_t *S, const char *fname, const rf_data_t *d) {
+    unsigned int allowed = S->d.fmu_type == RF_TYPE_CS ? RF_CS_STATES : RF_ME_STATES;
+    if (d->fmu_type != S->d.fmu_type) {
+        RF_ERR(fname, "the FMU state belongs to a %s instance; this is a %s instance", rf_type_name(d->fmu_type),
+                 rf_type_name(S->d.fmu_type));
+        return 0;
+    }
+    if (!rf_is_single_state(d->machine_state) || !(d->machine_state & allowed)) {
+        RF_ERR(fname, "the FMU state is corrupt (machine state 0x%x)", d->machine_state);
+        return 0;
+    }
+    return 1;
+}
+
 fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
     rf_fmustate_t *st;
     RF_BEGIN(fmi2GetFMUstate);
     if (!FMUstate) {
-        RF_ERROR("fmi2GetFMUstate", "FMUstate is NULL");
+        RF_ERR("fmi2GetFMUstate", "FMUstate is NULL");
         return fmi2Error;
     }
     if (*FMUstate) {
@@ -698,7 +704,7 @@ fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
     } else {
         st = (rf_fmustate_t *)S->allocate_memory(1, sizeof(rf_fmustate_t));
         if (!st) {
-            RF_ERROR("fmi2GetFMUstate", "allocateMemory(1, %lu) failed", (unsigned long)sizeof(rf_fmustate_t));
+            RF_ERR("fmi2GetFMUstate", "allocateMemory(1, %lu) failed", (unsigned long)sizeof(rf_fmustate_t));
             return fmi2Error;
         }
     }
@@ -714,6 +720,7 @@ fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate) {
     RF_BEGIN(fmi2SetFMUstate);
     st = rf_as_state(S, "fmi2SetFMUstate", FMUstate);
     if (!st) return fmi2Error;
+    if (!rf_state_fits(S, "fmi2SetFMUstate", &st->d)) return fmi2Error;
     S->d = st->d;
     rf_log(S, fmi2OK, RF_LOG_EVENTS, "fmi2SetFMUstate", "state restored: %s at t = %.17g",
            rf_state_name(S->d.machine_state), S->d.time);
@@ -732,50 +739,11 @@ fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
     return fmi2OK;
 }
 
-/* serialized layout (little/big endian and padding of the host; the header guards against
- * feeding it to a different FMU, a different build, or a different robofmu format):
- *   0  char[8]  magic "RFMUSTAT"
- *   8  uint32   format version
- *  12  uint32   header size (80)
- *  16  char[40] GUID of the FMU, NUL padded
- *  56  uint32   NX, NU, NP, NY
- *  72  uint64   payload size (sizeof rf_data_t)
- *  80  payload  raw rf_data_t                                                             */
-#define RF_SER_MAGIC "RFMUSTAT"
-#define RF_SER_VERSION 1u
-#define RF_SER_HEADER 80u
-#define RF_SER_GUIDLEN 40u
-
-static void rf_put_u32(fmi2Byte *b, size_t off, unsigned int v) {
-    unsigned long long w = v;
-    unsigned char t[4];
-    t[0] = (unsigned char)(w & 0xffu); t[1] = (unsigned char)((w >> 8) & 0xffu);
-    t[2] = (unsigned char)((w >> 16) & 0xffu); t[3] = (unsigned char)((w >> 24) & 0xffu);
-    memcpy(b + off, t, 4);
-}
-
-static unsigned int rf_get_u32(const fmi2Byte *b, size_t off) {
-    unsigned char t[4];
-    memcpy(t, b + off, 4);
-    return (unsigned int)t[0] | ((unsigned int)t[1] << 8) | ((unsigned int)t[2] << 16) | ((unsigned int)t[3] << 24);
-}
-
-static void rf_put_u64(fmi2Byte *b, size_t off, unsigned long long v) {
-    rf_put_u32(b, off, (unsigned int)(v & 0xffffffffu));
-    rf_put_u32(b, off + 4, (unsigned int)(v >> 32));
-}
-
-static unsigned long long rf_get_u64(const fmi2Byte *b, size_t off) {
-    return (unsigned long long)rf_get_u32(b, off) | ((unsigned long long)rf_get_u32(b, off + 4) << 32);
-}
-
-#define RF_SER_SIZE ((size_t)RF_SER_HEADER + sizeof(rf_data_t))
-
 fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate FMUstate, size_t *size) {
     RF_BEGIN(fmi2SerializedFMUstateSize);
     if (!rf_as_state(S, "fmi2SerializedFMUstateSize", FMUstate)) return fmi2Error;
     if (!size) {
-        RF_ERROR("fmi2SerializedFMUstateSize", "size is NULL");
+        RF_ERR("fmi2SerializedFMUstateSize", "size is NULL");
         return fmi2Error;
     }
     *size = RF_SER_SIZE;
@@ -784,95 +752,41 @@ fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate FMUstate, si
 
 fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate FMUstate, fmi2Byte serializedState[], size_t size) {
     rf_fmustate_t *st;
-    char guid[RF_SER_GUIDLEN];
     RF_BEGIN(fmi2SerializeFMUstate);
     st = rf_as_state(S, "fmi2SerializeFMUstate", FMUstate);
     if (!st) return fmi2Error;
     if (!serializedState) {
-        RF_ERROR("fmi2SerializeFMUstate", "serializedState is NULL");
+        RF_ERR("fmi2SerializeFMUstate", "serializedState is NULL");
         return fmi2Error;
     }
     if (size < RF_SER_SIZE) {
-        RF_ERROR("fmi2SerializeFMUstate", "buffer of %lu bytes is too small, %lu bytes are needed "
+        RF_ERR("fmi2SerializeFMUstate", "buffer of %lu bytes is too small, %lu bytes are needed "
                  "(see fmi2SerializedFMUstateSize)", (unsigned long)size, (unsigned long)RF_SER_SIZE);
         return fmi2Error;
     }
-    memset(serializedState, 0, RF_SER_SIZE);
-    memcpy(serializedState, RF_SER_MAGIC, 8);
-    rf_put_u32(serializedState, 8, RF_SER_VERSION);
-    rf_put_u32(serializedState, 12, RF_SER_HEADER);
-    memset(guid, 0, sizeof guid);
-    strncpy(guid, RF_GUID, sizeof guid - 1);
-    memcpy(serializedState + 16, guid, sizeof guid);
-    rf_put_u32(serializedState, 56, (unsigned int)RF_NX);
-    rf_put_u32(serializedState, 60, (unsigned int)RF_NU);
-    rf_put_u32(serializedState, 64, (unsigned int)RF_NP);
-    rf_put_u32(serializedState, 68, (unsigned int)RF_NY);
-    rf_put_u64(serializedState, 72, (unsigned long long)sizeof(rf_data_t));
-    memcpy(serializedState + RF_SER_HEADER, &st->d, sizeof(rf_data_t));
+    rf_core_serialize(&st->d, (unsigned char *)serializedState);
     return fmi2OK;
 }
 
 fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedState[], size_t size,
                                    fmi2FMUstate *FMUstate) {
-    char guid[RF_SER_GUIDLEN + 1];
     rf_data_t d;
     rf_fmustate_t *st;
-    unsigned int n[4];
-    int i;
-    static const int expect[4] = {RF_NX, RF_NU, RF_NP, RF_NY};
-    static const char *const what[4] = {"states", "inputs", "parameters", "outputs"};
     const char *fname = "fmi2DeSerializeFMUstate";
     RF_BEGIN(fmi2DeSerializeFMUstate);
     if (!serializedState || !FMUstate) {
-        RF_ERROR(fname, "%s is NULL", serializedState ? "FMUstate" : "serializedState");
+        RF_ERR(fname, "%s is NULL", serializedState ? "FMUstate" : "serializedState");
         return fmi2Error;
     }
-    if (size < RF_SER_HEADER) {
-        RF_ERROR(fname, "serialized state has %lu bytes, less than the %u-byte header", (unsigned long)size,
-                 RF_SER_HEADER);
-        return fmi2Error;
-    }
-    if (memcmp(serializedState, RF_SER_MAGIC, 8) != 0) {
-        RF_ERROR(fname, "not a robofmu FMU state (bad magic)");
-        return fmi2Error;
-    }
-    if (rf_get_u32(serializedState, 8) != RF_SER_VERSION || rf_get_u32(serializedState, 12) != RF_SER_HEADER) {
-        RF_ERROR(fname, "serialization format version %u (header %u bytes) is not supported; expected version %u",
-                 rf_get_u32(serializedState, 8), rf_get_u32(serializedState, 12), RF_SER_VERSION);
-        return fmi2Error;
-    }
-    memcpy(guid, serializedState + 16, RF_SER_GUIDLEN);
-    guid[RF_SER_GUIDLEN] = '\0';
-    if (strcmp(guid, RF_GUID) != 0) {
-        RF_ERROR(fname, "state was serialized by an FMU with GUID %s; this FMU has GUID %s", guid, RF_GUID);
-        return fmi2Error;
-    }
-    for (i = 0; i < 4; i++) {
-        n[i] = rf_get_u32(serializedState, 56 + 4 * (size_t)i);
-        if (n[i] != (unsigned int)expect[i]) {
-            RF_ERROR(fname, "serialized state has %u %s, this FMU has %d", n[i], what[i], expect[i]);
-            return fmi2Error;
-        }
-    }
-    if (rf_get_u64(serializedState, 72) != (unsigned long long)sizeof(rf_data_t) || size != RF_SER_SIZE) {
-        RF_ERROR(fname, "serialized state has %lu bytes (payload %llu), expected %lu (payload %lu)",
-                 (unsigned long)size, rf_get_u64(serializedState, 72), (unsigned long)RF_SER_SIZE,
-                 (unsigned long)sizeof(rf_data_t));
-        return fmi2Error;
-    }
-    memcpy(&d, serializedState + RF_SER_HEADER, sizeof d);
-    if (!rf_is_single_state(d.machine_state) || (d.machine_state & (RF_StartAndEnd | RF_Fatal))) {
-        RF_ERROR(fname, "serialized state is corrupt (machine state 0x%x)", d.machine_state);
-        return fmi2Error;
-    }
+    if (rf_core_deserialize(S, fname, (const unsigned char *)serializedState, size, &d) != RF_OK) return fmi2Error;
+    if (!rf_state_fits(S, fname, &d)) return fmi2Error;
     if (*FMUstate) {
         st = rf_as_state(S, fname, *FMUstate);
         if (!st) return fmi2Error;
     } else {
         st = (rf_fmustate_t *)S->allocate_memory(1, sizeof(rf_fmustate_t));
         if (!st) {
-            RF_ERROR(fname, "allocateMemory(1, %lu) failed", (unsigned long)sizeof(rf_fmustate_t));
+            RF_ERR(fname, "allocateMemory(1, %lu) failed", (unsigned long)sizeof(rf_fmustate_t));
             return fmi2Error;
         }
     }
@@ -884,96 +798,183 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedSta
 }
 
 /* ------------------------------------------------------------------------------------ */
-/* unsupported: partial derivatives, input/output derivatives                           */
+/* partial derivatives (CasADi forward AD)                                              */
 /* ------------------------------------------------------------------------------------ */
 
+/* In initializationMode: unknowns outputs, states and der(x), knowns inputs and parameters, through
+ * x0 = init(p, u).  Otherwise: unknowns outputs and der(x), knowns states and inputs. */
 fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReference vUnknown_ref[], size_t nUnknown,
                                         const fmi2ValueReference vKnown_ref[], size_t nKnown,
                                         const fmi2Real dvKnown[], fmi2Real dvUnknown[]) {
+    fmi2Status status = fmi2OK;
+    size_t i;
+    int init_mode;
+    const char *fname = "fmi2GetDirectionalDerivative";
     RF_BEGIN(fmi2GetDirectionalDerivative);
-    (void)vUnknown_ref; (void)nUnknown; (void)vKnown_ref; (void)nKnown; (void)dvKnown; (void)dvUnknown;
-    RF_ERROR("fmi2GetDirectionalDerivative", "not supported (providesDirectionalDerivative = false)");
-    return fmi2Error;
+    init_mode = (S->d.machine_state & RF_InitializationMode) != 0;
+    if (nUnknown == 0) return fmi2OK;
+    if (!vUnknown_ref || !dvUnknown || (nKnown > 0 && (!vKnown_ref || !dvKnown))) {
+        RF_ERR(fname, "%s is NULL (nUnknown = %lu, nKnown = %lu)",
+                 !vUnknown_ref ? "vUnknown_ref[]" : !dvUnknown ? "dvUnknown[]" : !vKnown_ref ? "vKnown_ref[]"
+                 : "dvKnown[]", (unsigned long)nUnknown, (unsigned long)nKnown);
+        return fmi2Error;
+    }
+    for (i = 0; i < nUnknown; i++) {
+        const rf_var_t *v;
+        if (vUnknown_ref[i] >= (fmi2ValueReference)RF_NVARS) {
+            RF_ERR(fname, "unknown value reference %u (vUnknown_ref[%lu]); this FMU has Real variables 0..%d",
+                     vUnknown_ref[i], (unsigned long)i, RF_NVARS - 1);
+            return fmi2Error;
+        }
+        v = &rf_vars[vUnknown_ref[i]];
+        if (!(v->array == RF_ARRAY_Y || v->array == RF_ARRAY_D || (init_mode && v->array == RF_ARRAY_X))) {
+            RF_ERR(fname, "vUnknown_ref[%lu] = %u: Variable %s is %s, not an unknown in state %s (unknowns: outputs "
+                     "and state derivatives der(x.*)%s)", (unsigned long)i, vUnknown_ref[i], v->name, rf_kind_name(v),
+                     rf_state_name(S->d.machine_state), init_mode ? ", states" : "");
+            return fmi2Error;
+        }
+    }
+    for (i = 0; i < nKnown; i++) {
+        const rf_var_t *v;
+        if (vKnown_ref[i] >= (fmi2ValueReference)RF_NVARS) {
+            RF_ERR(fname, "unknown value reference %u (vKnown_ref[%lu]); this FMU has Real variables 0..%d",
+                     vKnown_ref[i], (unsigned long)i, RF_NVARS - 1);
+            return fmi2Error;
+        }
+        v = &rf_vars[vKnown_ref[i]];
+        if (init_mode ? !(v->array == RF_ARRAY_U || v->array == RF_ARRAY_P)
+                      : !(v->array == RF_ARRAY_U || v->array == RF_ARRAY_X)) {
+            RF_ERR(fname, "vKnown_ref[%lu] = %u: Variable %s is %s, not a known in state %s (knowns: %s)",
+                     (unsigned long)i, vKnown_ref[i], v->name, rf_kind_name(v), rf_state_name(S->d.machine_state),
+                     init_mode ? "inputs and parameters" : "inputs and states x.*");
+            return fmi2Error;
+        }
+        if (!isfinite(dvKnown[i])) {
+            RF_ERR(fname, "dvKnown[%lu] = %g (seed of %s) is not finite", (unsigned long)i, dvKnown[i], v->name);
+            return fmi2Error;
+        }
+    }
+    rf_core_clear_seeds(S);
+    for (i = 0; i < nKnown; i++) {
+        const rf_var_t *v = &rf_vars[vKnown_ref[i]];
+        switch (v->array) {
+        case RF_ARRAY_U: S->s.su[v->index] += dvKnown[i]; break;
+        case RF_ARRAY_P: S->s.sp[v->index] += dvKnown[i]; break;
+        default: S->s.sx[v->index] += dvKnown[i]; break;
+        }
+    }
+    CALL(rf_core_jvp(S, fname, init_mode));
+    for (i = 0; i < nUnknown; i++) {
+        const rf_var_t *v = &rf_vars[vUnknown_ref[i]];
+        dvUnknown[i] = rf_core_sensitivity(S, v->array, v->index);
+    }
+END:
+    return status;
 }
+
+/* ------------------------------------------------------------------------------------ */
+/* Co-Simulation: input and output derivatives                                          */
+/* ------------------------------------------------------------------------------------ */
 
 fmi2Status fmi2SetRealInputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
                                        const fmi2Integer order[], const fmi2Real value[]) {
-    RF_BEGIN(fmi2SetRealInputDerivatives);
-    (void)value;
+    size_t i;
+    const char *fname = "fmi2SetRealInputDerivatives";
+    RF_BEGIN_CS(fmi2SetRealInputDerivatives);
     if (nvr == 0) return fmi2OK;
-    RF_ERROR("fmi2SetRealInputDerivatives",
-             "input derivatives are not supported (canInterpolateInputs = false): vr %u, order %d",
-             vr ? vr[0] : 0u, order ? (int)order[0] : 0);
-    return fmi2Error;
+    if (!vr || !order || !value) {
+        RF_ERR(fname, "%s is NULL but nvr = %lu", !vr ? "vr[]" : !order ? "order[]" : "value[]", (unsigned long)nvr);
+        return fmi2Error;
+    }
+    for (i = 0; i < nvr; i++) {
+        const rf_var_t *v;
+        if (vr[i] >= (fmi2ValueReference)RF_NVARS) {
+            RF_ERR(fname, "unknown value reference %u (vr[%lu]); this FMU has Real variables 0..%d", vr[i],
+                     (unsigned long)i, RF_NVARS - 1);
+            return fmi2Error;
+        }
+        v = &rf_vars[vr[i]];
+        if (v->array != RF_ARRAY_U) {
+            RF_ERR(fname, "Variable %s (vr %u) is %s: only inputs have derivatives to set; nothing stored", v->name,
+                     vr[i], rf_kind_name(v));
+            return fmi2Error;
+        }
+        if (order[i] != 1) {
+            RF_ERR(fname, "Variable %s: derivative order %d is not supported (the FMU interpolates inputs to first "
+                     "order, u(t) = u + du (t - t_k); order must be 1); nothing stored", v->name, (int)order[i]);
+            return fmi2Error;
+        }
+        if (!isfinite(value[i])) {
+            RF_ERR(fname, "Variable %s: derivative value %g is not finite; nothing stored", v->name, value[i]);
+            return fmi2Error;
+        }
+    }
+    for (i = 0; i < nvr; i++) S->d.du[rf_vars[vr[i]].index] = value[i];
+    rf_core_update_du_flag(&S->d);
+    return fmi2OK;
 }
 
 fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
                                         const fmi2Integer order[], fmi2Real value[]) {
-    RF_BEGIN(fmi2GetRealOutputDerivatives);
-    (void)value;
+    fmi2Status status = fmi2OK;
+    size_t i;
+    const char *fname = "fmi2GetRealOutputDerivatives";
+    RF_BEGIN_CS(fmi2GetRealOutputDerivatives);
     if (nvr == 0) return fmi2OK;
-    RF_ERROR("fmi2GetRealOutputDerivatives",
-             "output derivatives are not supported (maxOutputDerivativeOrder = 0): vr %u, order %d",
-             vr ? vr[0] : 0u, order ? (int)order[0] : 0);
-    return fmi2Error;
+    if (!vr || !order || !value) {
+        RF_ERR(fname, "%s is NULL but nvr = %lu", !vr ? "vr[]" : !order ? "order[]" : "value[]", (unsigned long)nvr);
+        return fmi2Error;
+    }
+    for (i = 0; i < nvr; i++) {
+        const rf_var_t *v;
+        if (vr[i] >= (fmi2ValueReference)RF_NVARS) {
+            RF_ERR(fname, "unknown value reference %u (vr[%lu]); this FMU has Real variables 0..%d", vr[i],
+                     (unsigned long)i, RF_NVARS - 1);
+            return fmi2Error;
+        }
+        v = &rf_vars[vr[i]];
+        if (v->array != RF_ARRAY_Y) {
+            RF_ERR(fname, "Variable %s (vr %u) is %s, not an output", v->name, vr[i], rf_kind_name(v));
+            return fmi2Error;
+        }
+        if (order[i] != 1) {
+            RF_ERR(fname, "Variable %s: derivative order %d is not available (maxOutputDerivativeOrder = 1)",
+                     v->name, (int)order[i]);
+            return fmi2Error;
+        }
+    }
+    CALL(rf_core_output_derivatives(S, fname));
+    for (i = 0; i < nvr; i++) value[i] = S->s.ydot[rf_vars[vr[i]].index];
+END:
+    return status;
 }
 
 /* ------------------------------------------------------------------------------------ */
-/* co-simulation step                                                                   */
+/* Co-Simulation: step                                                                  */
 /* ------------------------------------------------------------------------------------ */
 
 fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2Real communicationStepSize,
                       fmi2Boolean noSetFMUStatePriorToCurrentPoint) {
-    double tol;
-    int bad;
-    const char *fname = "fmi2DoStep";
-    RF_BEGIN(fmi2DoStep);
+    int rc;
+    RF_BEGIN_CS(fmi2DoStep);
     (void)noSetFMUStatePriorToCurrentPoint; /* states are always restorable */
-    if (!(communicationStepSize > 0.0) || !isfinite(communicationStepSize)) {
-        RF_ERROR(fname, "communicationStepSize = %g must be positive and finite", communicationStepSize);
-        return fmi2Error;
-    }
-    /* The master computes t_k = t0 + k*h; the FMU stores t_(k-1) + h.  The two differ by a few
-     * rounding errors of |t|, far below 1e-9*max(1,|t|); a skipped or repeated step (|dt| >= h)
-     * is far above it. */
-    tol = 1e-9 * fmax(1.0, fabs(S->d.time));
-    if (!isfinite(currentCommunicationPoint) || fabs(currentCommunicationPoint - S->d.time) > tol) {
-        RF_ERROR(fname, "currentCommunicationPoint = %.17g does not match the FMU time %.17g (difference %g, "
-                 "tolerance %g)", currentCommunicationPoint, S->d.time, currentCommunicationPoint - S->d.time, tol);
-        return fmi2Error;
-    }
-    if (rf_step(&S->work, currentCommunicationPoint, communicationStepSize, S->d.x, S->d.u, S->d.p, S->x_next) != 0) {
+    rc = rf_core_do_step(S, "fmi2DoStep", currentCommunicationPoint, communicationStepSize);
+    if (rc == RF_FATAL) {
         S->d.machine_state = RF_Error;
-        RF_ERROR(fname, "the model's step function failed at t = %.17g", currentCommunicationPoint);
         return fmi2Error;
     }
-    bad = rf_first_nonfinite(S->x_next, RF_NX);
-    if (bad >= 0) {
-        S->d.machine_state = RF_StepFailed;
-        S->d.terminated = 1;
-        S->d.last_successful_time = S->d.time;
-        rf_log(S, fmi2Discard, 0, fname,
-               "step from t = %.17g with h = %g gives non-finite state %s = %g; state kept at t = %.17g, "
-               "the FMU requests termination (fmi2Terminated = true) unless restored with fmi2SetFMUstate",
-               currentCommunicationPoint, communicationStepSize, rf_var_name(RF_ARRAY_X, bad), S->x_next[bad],
-               S->d.time);
-        return fmi2Discard;
-    }
-    if (RF_NX > 0) memcpy(S->d.x, S->x_next, sizeof(double) * (size_t)RF_NX);
-    S->d.time = currentCommunicationPoint + communicationStepSize;
-    S->d.last_successful_time = S->d.time;
-    S->d.y_dirty = 1;
-    return fmi2OK;
+    if (rc == RF_DISCARD) S->d.machine_state = RF_StepFailed;
+    return (fmi2Status)rc;
 }
 
 fmi2Status fmi2CancelStep(fmi2Component c) {
-    RF_BEGIN(fmi2CancelStep);
+    RF_BEGIN_CS(fmi2CancelStep);
     /* unreachable: fmi2DoStep is synchronous, so the FMU is never in stepInProgress */
     return fmi2Error;
 }
 
 fmi2Status fmi2GetStatus(fmi2Component c, const fmi2StatusKind s, fmi2Status *value) {
-    RF_BEGIN(fmi2GetStatus);
+    RF_BEGIN_CS(fmi2GetStatus);
     (void)value;
     rf_log(S, fmi2Discard, 0, "fmi2GetStatus", "status kind %d is not available: fmi2DoStep is synchronous and never "
            "returns fmi2Pending", (int)s);
@@ -981,9 +982,9 @@ fmi2Status fmi2GetStatus(fmi2Component c, const fmi2StatusKind s, fmi2Status *va
 }
 
 fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind s, fmi2Real *value) {
-    RF_BEGIN(fmi2GetRealStatus);
+    RF_BEGIN_CS(fmi2GetRealStatus);
     if (!value) {
-        RF_ERROR("fmi2GetRealStatus", "value is NULL");
+        RF_ERR("fmi2GetRealStatus", "value is NULL");
         return fmi2Error;
     }
     if (s == fmi2LastSuccessfulTime) {
@@ -996,16 +997,16 @@ fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind s, fmi2Real *
 }
 
 fmi2Status fmi2GetIntegerStatus(fmi2Component c, const fmi2StatusKind s, fmi2Integer *value) {
-    RF_BEGIN(fmi2GetIntegerStatus);
+    RF_BEGIN_CS(fmi2GetIntegerStatus);
     (void)value;
     rf_log(S, fmi2Discard, 0, "fmi2GetIntegerStatus", "status kind %d is not available", (int)s);
     return fmi2Discard;
 }
 
 fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind s, fmi2Boolean *value) {
-    RF_BEGIN(fmi2GetBooleanStatus);
+    RF_BEGIN_CS(fmi2GetBooleanStatus);
     if (!value) {
-        RF_ERROR("fmi2GetBooleanStatus", "value is NULL");
+        RF_ERR("fmi2GetBooleanStatus", "value is NULL");
         return fmi2Error;
     }
     if (s == fmi2Terminated) {
@@ -1017,7 +1018,7 @@ fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind s, fmi2Boo
 }
 
 fmi2Status fmi2GetStringStatus(fmi2Component c, const fmi2StatusKind s, fmi2String *value) {
-    RF_BEGIN(fmi2GetStringStatus);
+    RF_BEGIN_CS(fmi2GetStringStatus);
     (void)value;
     rf_log(S, fmi2Discard, 0, "fmi2GetStringStatus", "status kind %d is not available: fmi2DoStep is synchronous",
            (int)s);
@@ -1025,57 +1026,124 @@ fmi2Status fmi2GetStringStatus(fmi2Component c, const fmi2StatusKind s, fmi2Stri
 }
 
 /* ------------------------------------------------------------------------------------ */
-/* Model Exchange: not supported (Co-Simulation only)                                   */
+/* Model Exchange: continuous states x, derivatives deriv(t, x, u, p), no events        */
 /* ------------------------------------------------------------------------------------ */
 
-static fmi2Status rf_no_me(fmi2Component c, const char *fname) {
-    rf_instance_t *S = (rf_instance_t *)c;
-    if (!rf_valid(S)) return fmi2Error;
-    RF_ERROR(fname, "Model Exchange is not supported: %s is a Co-Simulation-only FMU", RF_MODEL_IDENTIFIER_STR);
-    return fmi2Error;
+fmi2Status fmi2EnterEventMode(fmi2Component c) {
+    RF_BEGIN_ME(fmi2EnterEventMode);
+    S->d.machine_state = RF_EventMode;
+    rf_log(S, fmi2OK, RF_LOG_EVENTS, "fmi2EnterEventMode", "eventMode at t = %.17g", S->d.time);
+    return fmi2OK;
 }
-
-fmi2Status fmi2EnterEventMode(fmi2Component c) { return rf_no_me(c, "fmi2EnterEventMode"); }
 
 fmi2Status fmi2NewDiscreteStates(fmi2Component c, fmi2EventInfo *fmi2eventInfo) {
-    (void)fmi2eventInfo;
-    return rf_no_me(c, "fmi2NewDiscreteStates");
+    RF_BEGIN_ME(fmi2NewDiscreteStates);
+    if (!fmi2eventInfo) {
+        RF_ERR("fmi2NewDiscreteStates", "fmi2eventInfo is NULL");
+        return fmi2Error;
+    }
+    /* no discrete states, no events: nothing to iterate */
+    fmi2eventInfo->newDiscreteStatesNeeded = fmi2False;
+    fmi2eventInfo->terminateSimulation = fmi2False;
+    fmi2eventInfo->nominalsOfContinuousStatesChanged = fmi2False;
+    fmi2eventInfo->valuesOfContinuousStatesChanged = fmi2False;
+    fmi2eventInfo->nextEventTimeDefined = fmi2False;
+    fmi2eventInfo->nextEventTime = 0.0;
+    return fmi2OK;
 }
 
-fmi2Status fmi2EnterContinuousTimeMode(fmi2Component c) { return rf_no_me(c, "fmi2EnterContinuousTimeMode"); }
+fmi2Status fmi2EnterContinuousTimeMode(fmi2Component c) {
+    RF_BEGIN_ME(fmi2EnterContinuousTimeMode);
+    S->d.machine_state = RF_ContinuousTimeMode;
+    rf_log(S, fmi2OK, RF_LOG_EVENTS, "fmi2EnterContinuousTimeMode", "continuousTimeMode at t = %.17g", S->d.time);
+    return fmi2OK;
+}
 
 fmi2Status fmi2CompletedIntegratorStep(fmi2Component c, fmi2Boolean noSetFMUStatePriorToCurrentPoint,
                                        fmi2Boolean *enterEventMode, fmi2Boolean *terminateSimulation) {
-    (void)noSetFMUStatePriorToCurrentPoint; (void)enterEventMode; (void)terminateSimulation;
-    return rf_no_me(c, "fmi2CompletedIntegratorStep");
+    RF_BEGIN_ME(fmi2CompletedIntegratorStep);
+    (void)noSetFMUStatePriorToCurrentPoint;
+    if (!enterEventMode || !terminateSimulation) {
+        RF_ERR("fmi2CompletedIntegratorStep", "%s is NULL", !enterEventMode ? "enterEventMode" : "terminateSimulation");
+        return fmi2Error;
+    }
+    *enterEventMode = fmi2False;
+    *terminateSimulation = fmi2False;
+    return fmi2OK;
 }
 
 fmi2Status fmi2SetTime(fmi2Component c, fmi2Real time) {
-    (void)time;
-    return rf_no_me(c, "fmi2SetTime");
+    RF_BEGIN_ME(fmi2SetTime);
+    if (!isfinite(time)) {
+        RF_ERR("fmi2SetTime", "time = %g is not finite; time unchanged (%.17g)", time, S->d.time);
+        return fmi2Error;
+    }
+    S->d.time = time;
+    rf_core_touch(&S->d);
+    return fmi2OK;
+}
+
+static fmi2Status rf_check_nx(rf_instance_t *S, const char *fname, const void *x, size_t nx, const char *what) {
+    if (nx != (size_t)RF_NX) {
+        RF_ERR(fname, "%s = %lu, but this FMU has %d continuous states", what, (unsigned long)nx, RF_NX);
+        return fmi2Error;
+    }
+    if (nx > 0 && !x) {
+        RF_ERR(fname, "the array is NULL but %s = %lu", what, (unsigned long)nx);
+        return fmi2Error;
+    }
+    return fmi2OK;
 }
 
 fmi2Status fmi2SetContinuousStates(fmi2Component c, const fmi2Real x[], size_t nx) {
-    (void)x; (void)nx;
-    return rf_no_me(c, "fmi2SetContinuousStates");
+    size_t i;
+    RF_BEGIN_ME(fmi2SetContinuousStates);
+    if (rf_check_nx(S, "fmi2SetContinuousStates", x, nx, "nx") != fmi2OK) return fmi2Error;
+    for (i = 0; i < nx; i++) {
+        if (!isfinite(x[i])) {
+            RF_ERR("fmi2SetContinuousStates", "x[%lu] (%s) = %g is not finite; states unchanged", (unsigned long)i,
+                     rf_var_name(RF_ARRAY_X, (int)i), x[i]);
+            return fmi2Error;
+        }
+    }
+    if (nx > 0) memcpy(S->d.x, x, sizeof(double) * nx);
+    rf_core_touch(&S->d);
+    return fmi2OK;
 }
 
 fmi2Status fmi2GetDerivatives(fmi2Component c, fmi2Real derivatives[], size_t nx) {
-    (void)derivatives; (void)nx;
-    return rf_no_me(c, "fmi2GetDerivatives");
+    fmi2Status status = fmi2OK;
+    RF_BEGIN_ME(fmi2GetDerivatives);
+    if (rf_check_nx(S, "fmi2GetDerivatives", derivatives, nx, "nx") != fmi2OK) return fmi2Error;
+    CALL(rf_ensure_xd(S, "fmi2GetDerivatives"));
+    if (nx > 0) memcpy(derivatives, S->d.xd, sizeof(double) * nx);
+END:
+    return status;
 }
 
 fmi2Status fmi2GetEventIndicators(fmi2Component c, fmi2Real eventIndicators[], size_t ni) {
-    (void)eventIndicators; (void)ni;
-    return rf_no_me(c, "fmi2GetEventIndicators");
+    RF_BEGIN_ME(fmi2GetEventIndicators);
+    (void)eventIndicators;
+    if (ni != 0) {
+        RF_ERR("fmi2GetEventIndicators", "ni = %lu, but this FMU has 0 event indicators", (unsigned long)ni);
+        return fmi2Error;
+    }
+    return fmi2OK;
 }
 
 fmi2Status fmi2GetContinuousStates(fmi2Component c, fmi2Real x[], size_t nx) {
-    (void)x; (void)nx;
-    return rf_no_me(c, "fmi2GetContinuousStates");
+    fmi2Status status = fmi2OK;
+    RF_BEGIN_ME(fmi2GetContinuousStates);
+    if (rf_check_nx(S, "fmi2GetContinuousStates", x, nx, "nx") != fmi2OK) return fmi2Error;
+    CALL(rf_ensure_x(S, "fmi2GetContinuousStates"));
+    if (nx > 0) memcpy(x, S->d.x, sizeof(double) * nx);
+END:
+    return status;
 }
 
 fmi2Status fmi2GetNominalsOfContinuousStates(fmi2Component c, fmi2Real x_nominal[], size_t nx) {
-    (void)x_nominal; (void)nx;
-    return rf_no_me(c, "fmi2GetNominalsOfContinuousStates");
+    RF_BEGIN_ME(fmi2GetNominalsOfContinuousStates);
+    if (rf_check_nx(S, "fmi2GetNominalsOfContinuousStates", x_nominal, nx, "nx") != fmi2OK) return fmi2Error;
+    if (nx > 0) memcpy(x_nominal, rf_x_nominal, sizeof(double) * nx);
+    return fmi2OK;
 }

@@ -1,20 +1,25 @@
 /*
- * robofmu_model.h - the interface between the generic FMI 2.0 Co-Simulation wrapper
- * (fmi2_wrapper.c, identical in every robofmu FMU) and the per-FMU generated glue
- * (model.c / model.h, written by robofmu.fmu.build from the FMU's spec).
+ * robofmu_model.h - the interface between the generic FMI wrappers (fmi2_wrapper.c for FMI 2.0,
+ * fmi3_wrapper.c for FMI 3.0, identical in every robofmu FMU) and the per-FMU generated glue
+ * (model.c / model.h, written by robofmu.fmu.build from the FMU's spec).  model.c is the same
+ * for both FMI versions: it carries the FMI 2.0 table (one row per scalar) and the FMI 3.0 table
+ * (one row per variable), and the call-throughs into the CasADi C.
  *
  * The generated model.h defines:
  *   MODEL_IDENTIFIER            bare identifier (also the binary's base name)
  *   RF_MODEL_IDENTIFIER_STR     the same as a string literal
  *   RF_GUID                     "{xxxxxxxx-...}" string literal, identical to modelDescription.xml
+ *                               (guid in FMI 2.0, instantiationToken in FMI 3.0)
  *   RF_NX, RF_NU, RF_NP, RF_NY  sizes of the state, input, parameter and output vectors
- *   RF_NVARS                    number of FMI variables; value references are 0 .. RF_NVARS-1
+ *   RF_NVARS                    FMI 2.0 variables (scalars); value references 0 .. RF_NVARS-1:
+ *                               p, u, y, x, der(x)
+ *   RF_NVARS3                   FMI 3.0 variables; value references 0 .. RF_NVARS3-1: time, then one
+ *                               per Signal of p, u, y, x, der(x)
  *   RF_SZ_ARG, RF_SZ_RES, RF_SZ_IW, RF_SZ_W   CasADi work sizes (max over the Functions)
  *   RF_DEFAULT_STEP             DefaultExperiment stepSize (informational)
- *   rf_vars, rf_u_start, rf_p_start, rf_init, rf_output, rf_step: renamed per model so that
- *                               several FMUs can be linked into one process or one binary.
+ *   rf_*: renamed per model (<modelIdentifier>_rf_*) so that several FMUs can be linked into one
+ *                               process or one binary.
  *
- * The generated model.c defines the tables and three thin functions that call the CasADi C.
  * Everything the glue needs at run time is passed in; the glue keeps no mutable state.
  */
 #ifndef ROBOFMU_MODEL_H
@@ -31,14 +36,22 @@
 /* array sizes that are never zero (C99 forbids zero-length arrays) */
 #define RF_ALLOC(n) ((n) > 0 ? (n) : 1)
 
-/* which of the four vectors an FMI variable lives in */
-typedef enum { RF_ARRAY_X = 0, RF_ARRAY_U = 1, RF_ARRAY_P = 2, RF_ARRAY_Y = 3 } rf_array_t;
+/* which vector an FMI variable lives in */
+typedef enum {
+    RF_ARRAY_X = 0, /* continuous states x */
+    RF_ARRAY_U = 1, /* inputs u */
+    RF_ARRAY_P = 2, /* parameters p */
+    RF_ARRAY_Y = 3, /* outputs y */
+    RF_ARRAY_D = 4, /* state derivatives der(x) = deriv(t, x, u, p) */
+    RF_ARRAY_T = 5  /* the independent variable time (FMI 3.0 only) */
+} rf_array_t;
 
 typedef enum {
     RF_CAUSALITY_PARAMETER = 0,
     RF_CAUSALITY_INPUT = 1,
     RF_CAUSALITY_OUTPUT = 2,
-    RF_CAUSALITY_LOCAL = 3
+    RF_CAUSALITY_LOCAL = 3,
+    RF_CAUSALITY_INDEPENDENT = 4
 } rf_causality_t;
 
 typedef enum {
@@ -47,14 +60,27 @@ typedef enum {
     RF_VARIABILITY_CONTINUOUS = 2
 } rf_variability_t;
 
-/* one row of the value-reference table: rf_vars[vr] */
+/* one row of the FMI 2.0 value-reference table: rf_vars[vr] */
 typedef struct {
-    const char *name;          /* FMI structured name, e.g. "tau[1]", "W0[3,2]" */
+    const char *name;          /* FMI structured name, e.g. "tau[1]", "W0[3,2]", "der(x.q[1])" */
     unsigned char array;       /* rf_array_t */
     unsigned char causality;   /* rf_causality_t */
     unsigned char variability; /* rf_variability_t */
     int index;                 /* index into that vector */
 } rf_var_t;
+
+/* one row of the FMI 3.0 value-reference table: rf_vars3[vr]; a variable is rows x cols elements
+ * starting at `offset` of its vector, stored column-major there and serialized row-major in FMI 3.0:
+ * element k of the FMI 3.0 array is vector entry offset + (k % cols) * rows + k / cols */
+typedef struct {
+    const char *name;          /* "q", "W0", "x.W", "der(x.W)", "time" */
+    unsigned char array;       /* rf_array_t */
+    unsigned char causality;   /* rf_causality_t */
+    unsigned char variability; /* rf_variability_t */
+    int offset;
+    int rows;
+    int cols;
+} rf_var3_t;
 
 /* fixed-size CasADi work area, one per FMU instance (allocated with the instance) */
 typedef struct {
@@ -65,16 +91,33 @@ typedef struct {
 } rf_work_t;
 
 RF_INTERNAL extern const rf_var_t rf_vars[RF_ALLOC(RF_NVARS)];
+RF_INTERNAL extern const rf_var3_t rf_vars3[RF_ALLOC(RF_NVARS3)];
 RF_INTERNAL extern const double rf_u_start[RF_ALLOC(RF_NU)];
 RF_INTERNAL extern const double rf_p_start[RF_ALLOC(RF_NP)];
+RF_INTERNAL extern const double rf_x_nominal[RF_ALLOC(RF_NX)];
 
-/* All return 0 on success, non-zero if the CasADi function reported a failure. */
+/* All return 0 on success, non-zero if the CasADi function reported a failure.  Outputs must not
+ * alias inputs. */
 /* x0[NX] = init(p[NP], u[NU]) */
 RF_INTERNAL int rf_init(rf_work_t *work, const double *p, const double *u, double *x0);
 /* y[NY] = output(t, x[NX], u[NU], p[NP]) */
 RF_INTERNAL int rf_output(rf_work_t *work, double t, const double *x, const double *u, const double *p, double *y);
-/* x_next[NX] = step(t, h, x[NX], u[NU], p[NP]); x_next must not alias x */
+/* xdot[NX] = deriv(t, x, u, p) */
+RF_INTERNAL int rf_deriv(rf_work_t *work, double t, const double *x, const double *u, const double *p, double *xdot);
+/* x_next[NX] = step(t, h, x, u, p), u held over [t, t + h] */
 RF_INTERNAL int rf_step(rf_work_t *work, double t, double h, const double *x, const double *u, const double *p,
                         double *x_next);
+/* x_next[NX] = step with the input ramp u + du (tau - t) over [t, t + h] (first-order hold) */
+RF_INTERNAL int rf_step_du(rf_work_t *work, double t, double h, const double *x, const double *u, const double *du,
+                           const double *p, double *x_next);
+/* ydot[NY] = d/dt output along xdot = deriv(t, x, u, p) and du */
+RF_INTERNAL int rf_output_der(rf_work_t *work, double t, const double *x, const double *u, const double *du,
+                              const double *p, double *ydot);
+/* (dy[NY], dxdot[NX]) = Jacobian of (output, deriv) in (x, u) times (dx, du) */
+RF_INTERNAL int rf_jvp(rf_work_t *work, double t, const double *x, const double *u, const double *p,
+                       const double *dx, const double *du, double *dy, double *dxdot);
+/* (dx0[NX], dy[NY], dxdot[NX]) = Jacobian of (init, output, deriv) at x = init(p, u) in (p, u) times (dp, du) */
+RF_INTERNAL int rf_jvp_init(rf_work_t *work, double t, const double *p, const double *u, const double *dp,
+                            const double *du, double *dx0, double *dy, double *dxdot);
 
 #endif /* ROBOFMU_MODEL_H */

@@ -1,0 +1,404 @@
+/*
+ * rf_core.h - the model-evaluation core shared by fmi2_wrapper.c and fmi3_wrapper.c.
+ *
+ * Not a library: each wrapper includes it once, after defining
+ *   - rf_instance_t, a struct with at least the members `rf_data_t d`, `rf_work_t work` and
+ *     `rf_scratch_t s` (the types are declared here, before the wrapper's struct: include this
+ *     file's first part with RF_CORE_TYPES, see below);
+ *   - static void rf_core_log(const rf_instance_t *S, int status, const char *fname, const char *fmt, ...);
+ *     which logs one message with status RF_WARNING/RF_DISCARD/RF_ERROR.
+ * Everything here works on plain data and returns an RF_* status that has the numeric value of
+ * both fmi2Status and fmi3Status (OK 0, Warning 1, Discard 2, Error 3, Fatal 4).
+ *
+ * The FMU state (an FMU state copy, serialization) is exactly rf_data_t.
+ */
+#ifndef RF_CORE_H
+#define RF_CORE_H
+
+#include <math.h>
+#include <string.h>
+
+#include "robofmu_model.h"
+
+#define RF_OK 0
+#define RF_WARNING 1
+#define RF_DISCARD 2
+#define RF_ERROR 3
+#define RF_FATAL 4
+
+#define RF_TYPE_ME 0 /* fmi2ModelExchange / fmi3InstantiateModelExchange */
+#define RF_TYPE_CS 1 /* fmi2CoSimulation / fmi3InstantiateCoSimulation */
+
+/* everything that defines the simulation state (what an FMU state captures) */
+typedef struct {
+    double x[RF_ALLOC(RF_NX)];
+    double u[RF_ALLOC(RF_NU)];
+    double du[RF_ALLOC(RF_NU)];  /* first time derivatives of the inputs (CS input interpolation) */
+    double p[RF_ALLOC(RF_NP)];
+    double y[RF_ALLOC(RF_NY)];   /* cache of output(t, x, u, p), valid if !y_dirty */
+    double xd[RF_ALLOC(RF_NX)];  /* cache of deriv(t, x, u, p), valid if !xd_dirty */
+    double time;                 /* current time (CS: communication point) */
+    double start_time;
+    double stop_time;
+    double last_successful_time; /* CS: end of the last successful communication step */
+    unsigned int machine_state;  /* one state bit of the wrapper's state machine */
+    int fmu_type;                /* RF_TYPE_ME or RF_TYPE_CS */
+    int stop_time_defined;
+    int x_dirty;                 /* before/in initialization: x must be recomputed from init(p, u) */
+    int y_dirty;
+    int xd_dirty;
+    int du_nonzero;              /* some du != 0: doStep uses step_du, else the plain step */
+    int terminated;              /* CS: fmi2GetBooleanStatus(fmi2Terminated) */
+} rf_data_t;
+
+/* scratch areas, not part of the FMU state */
+typedef struct {
+    double x_next[RF_ALLOC(RF_NX)];
+    double sx[RF_ALLOC(RF_NX)]; /* seeds of the directional derivative */
+    double su[RF_ALLOC(RF_NU)];
+    double sp[RF_ALLOC(RF_NP)];
+    double rx[RF_ALLOC(RF_NX)]; /* sensitivities: dx0, dy, dxdot */
+    double ry[RF_ALLOC(RF_NY)];
+    double rxd[RF_ALLOC(RF_NX)];
+    double ydot[RF_ALLOC(RF_NY)];
+} rf_scratch_t;
+
+#if defined(__GNUC__)
+#define RF_MAYBE_UNUSED __attribute__((unused))
+#define RF_PRINTF(a, b) __attribute__((format(printf, a, b)))
+#else
+#define RF_MAYBE_UNUSED
+#define RF_PRINTF(a, b)
+#endif
+
+#endif /* RF_CORE_H */
+
+/* ---------------------------------------------------------------------------------------------- */
+/* second part: the functions (needs rf_instance_t and rf_core_log)                               */
+/* ---------------------------------------------------------------------------------------------- */
+#if defined(RF_CORE_FUNCTIONS) && !defined(RF_CORE_FUNCTIONS_DONE)
+#define RF_CORE_FUNCTIONS_DONE
+
+#define RF_CORE_ERROR(fname, ...) rf_core_log(S, RF_ERROR, fname, __VA_ARGS__)
+
+/* the FMI 2.0 (per element) name of vector entry `index` of `array` */
+RF_MAYBE_UNUSED static const char *rf_var_name(int array, int index) {
+    int vr;
+    for (vr = 0; vr < RF_NVARS; vr++) {
+        if (rf_vars[vr].array == array && rf_vars[vr].index == index) return rf_vars[vr].name;
+    }
+    return "?";
+}
+
+RF_MAYBE_UNUSED static int rf_first_nonfinite(const double *v, int n) {
+    int i;
+    for (i = 0; i < n; i++) {
+        if (!isfinite(v[i])) return i;
+    }
+    return -1;
+}
+
+RF_MAYBE_UNUSED static void rf_core_start_values(rf_data_t *d, int fmu_type) {
+    memset(d, 0, sizeof *d);
+    if (RF_NU > 0) memcpy(d->u, rf_u_start, sizeof(double) * (size_t)RF_NU);
+    if (RF_NP > 0) memcpy(d->p, rf_p_start, sizeof(double) * (size_t)RF_NP);
+    d->fmu_type = fmu_type;
+    d->x_dirty = 1;
+    d->y_dirty = 1;
+    d->xd_dirty = 1;
+}
+
+/* anything that x, u, p or time depends on changed */
+RF_MAYBE_UNUSED static void rf_core_touch(rf_data_t *d) {
+    d->y_dirty = 1;
+    d->xd_dirty = 1;
+}
+
+/* before the end of initialization the state follows init(p, u) */
+RF_MAYBE_UNUSED static int rf_ensure_x(rf_instance_t *S, const char *fname) {
+    int bad;
+    if (!S->d.x_dirty) return RF_OK;
+    if (rf_init(&S->work, S->d.p, S->d.u, S->d.x) != 0) {
+        RF_CORE_ERROR(fname, "the model's init function failed");
+        return RF_ERROR;
+    }
+    bad = rf_first_nonfinite(S->d.x, RF_NX);
+    if (bad >= 0) {
+        RF_CORE_ERROR(fname, "init(p, u) gives a non-finite initial state %s = %g; check the parameters",
+                      rf_var_name(RF_ARRAY_X, bad), S->d.x[bad]);
+        return RF_ERROR;
+    }
+    S->d.x_dirty = 0;
+    rf_core_touch(&S->d);
+    return RF_OK;
+}
+
+RF_MAYBE_UNUSED static int rf_ensure_y(rf_instance_t *S, const char *fname) {
+    int bad, status;
+    status = rf_ensure_x(S, fname);
+    if (status > RF_WARNING) return status;
+    if (!S->d.y_dirty) return RF_OK;
+    if (rf_output(&S->work, S->d.time, S->d.x, S->d.u, S->d.p, S->d.y) != 0) {
+        RF_CORE_ERROR(fname, "the model's output function failed");
+        return RF_ERROR;
+    }
+    S->d.y_dirty = 0;
+    bad = rf_first_nonfinite(S->d.y, RF_NY);
+    if (bad >= 0) {
+        rf_core_log(S, RF_WARNING, fname, "output %s = %g is not finite", rf_var_name(RF_ARRAY_Y, bad), S->d.y[bad]);
+        return RF_WARNING;
+    }
+    return RF_OK;
+}
+
+RF_MAYBE_UNUSED static int rf_ensure_xd(rf_instance_t *S, const char *fname) {
+    int bad, status;
+    status = rf_ensure_x(S, fname);
+    if (status > RF_WARNING) return status;
+    if (!S->d.xd_dirty) return RF_OK;
+    if (rf_deriv(&S->work, S->d.time, S->d.x, S->d.u, S->d.p, S->d.xd) != 0) {
+        RF_CORE_ERROR(fname, "the model's deriv function failed");
+        return RF_ERROR;
+    }
+    S->d.xd_dirty = 0;
+    bad = rf_first_nonfinite(S->d.xd, RF_NX);
+    if (bad >= 0) {
+        rf_core_log(S, RF_WARNING, fname, "state derivative der(%s) = %g is not finite at t = %.17g",
+                    rf_var_name(RF_ARRAY_X, bad), S->d.xd[bad], S->d.time);
+        return RF_WARNING;
+    }
+    return RF_OK;
+}
+
+/* the value of vector entry (array, index), computing what is needed */
+RF_MAYBE_UNUSED static int rf_core_get(rf_instance_t *S, const char *fname, int array, int index, double *value) {
+    int status = RF_OK;
+    switch (array) {
+    case RF_ARRAY_X:
+        status = rf_ensure_x(S, fname);
+        if (status <= RF_WARNING) *value = S->d.x[index];
+        break;
+    case RF_ARRAY_U: *value = S->d.u[index]; break;
+    case RF_ARRAY_P: *value = S->d.p[index]; break;
+    case RF_ARRAY_Y:
+        status = rf_ensure_y(S, fname);
+        if (status <= RF_WARNING) *value = S->d.y[index];
+        break;
+    case RF_ARRAY_D:
+        status = rf_ensure_xd(S, fname);
+        if (status <= RF_WARNING) *value = S->d.xd[index];
+        break;
+    default: *value = S->d.time; break;
+    }
+    return status;
+}
+
+/* One communication step [t, t + h]: checks, then step or step_du (first-order hold) when some du != 0.
+ * A non-finite state keeps the old state and returns RF_DISCARD (the FMU then requests termination). */
+RF_MAYBE_UNUSED static int rf_core_do_step(rf_instance_t *S, const char *fname, double t, double h) {
+    double tol;
+    int bad, rc;
+    if (!(h > 0.0) || !isfinite(h)) {
+        RF_CORE_ERROR(fname, "communicationStepSize = %g must be positive and finite", h);
+        return RF_ERROR;
+    }
+    /* The master computes t_k = t0 + k*h; the FMU stores t_(k-1) + h.  The two differ by a few
+     * rounding errors of |t|, far below 1e-9*max(1,|t|); a skipped or repeated step (|dt| >= h)
+     * is far above it. */
+    tol = 1e-9 * fmax(1.0, fabs(S->d.time));
+    if (!isfinite(t) || fabs(t - S->d.time) > tol) {
+        RF_CORE_ERROR(fname, "currentCommunicationPoint = %.17g does not match the FMU time %.17g (difference %g, "
+                      "tolerance %g)", t, S->d.time, t - S->d.time, tol);
+        return RF_ERROR;
+    }
+    if (S->d.stop_time_defined) {
+        double stol = 1e-9 * fmax(1.0, fabs(S->d.stop_time));
+        if (t + h > S->d.stop_time + stol) {
+            RF_CORE_ERROR(fname, "the step from t = %.17g with h = %g ends at %.17g, after stopTime = %.17g set by "
+                          "the importer (tolerance %g); the FMU does not simulate past stopTime",
+                          t, h, t + h, S->d.stop_time, stol);
+            return RF_ERROR;
+        }
+    }
+    if (S->d.du_nonzero) {
+        rc = rf_step_du(&S->work, t, h, S->d.x, S->d.u, S->d.du, S->d.p, S->s.x_next);
+    } else {
+        rc = rf_step(&S->work, t, h, S->d.x, S->d.u, S->d.p, S->s.x_next);
+    }
+    if (rc != 0) {
+        RF_CORE_ERROR(fname, "the model's step function failed at t = %.17g", t);
+        return RF_FATAL; /* the caller moves the instance into its error state and returns Error */
+    }
+    bad = rf_first_nonfinite(S->s.x_next, RF_NX);
+    if (bad >= 0) {
+        S->d.terminated = 1;
+        S->d.last_successful_time = S->d.time;
+        rf_core_log(S, RF_DISCARD, fname,
+                    "step from t = %.17g with h = %g gives non-finite state %s = %g; state kept at t = %.17g, "
+                    "the FMU requests termination unless restored with a saved FMU state",
+                    t, h, rf_var_name(RF_ARRAY_X, bad), S->s.x_next[bad], S->d.time);
+        return RF_DISCARD;
+    }
+    if (RF_NX > 0) memcpy(S->d.x, S->s.x_next, sizeof(double) * (size_t)RF_NX);
+    S->d.time = t + h;
+    S->d.last_successful_time = S->d.time;
+    rf_core_touch(&S->d);
+    return RF_OK;
+}
+
+RF_MAYBE_UNUSED static void rf_core_update_du_flag(rf_data_t *d) {
+    int i;
+    d->du_nonzero = 0;
+    for (i = 0; i < RF_NU; i++) {
+        if (d->du[i] != 0.0) d->du_nonzero = 1;
+    }
+}
+
+/* S->s.ydot = d/dt output at the current point (inputs ramp with du) */
+RF_MAYBE_UNUSED static int rf_core_output_derivatives(rf_instance_t *S, const char *fname) {
+    int bad;
+    if (rf_output_der(&S->work, S->d.time, S->d.x, S->d.u, S->d.du, S->d.p, S->s.ydot) != 0) {
+        RF_CORE_ERROR(fname, "the model's output derivative function failed");
+        return RF_ERROR;
+    }
+    bad = rf_first_nonfinite(S->s.ydot, RF_NY);
+    if (bad >= 0) {
+        rf_core_log(S, RF_WARNING, fname, "derivative of output %s = %g is not finite", rf_var_name(RF_ARRAY_Y, bad),
+                    S->s.ydot[bad]);
+        return RF_WARNING;
+    }
+    return RF_OK;
+}
+
+RF_MAYBE_UNUSED static void rf_core_clear_seeds(rf_instance_t *S) {
+    memset(S->s.sx, 0, sizeof S->s.sx);
+    memset(S->s.su, 0, sizeof S->s.su);
+    memset(S->s.sp, 0, sizeof S->s.sp);
+}
+
+/* directional derivatives for the seeds in S->s.sx/su/sp: init_mode -> through x0 = init(p, u)
+ * (knowns p, u; results rx = dx0, ry = dy, rxd = dxdot), else knowns x, u (results ry, rxd) */
+RF_MAYBE_UNUSED static int rf_core_jvp(rf_instance_t *S, const char *fname, int init_mode) {
+    int rc;
+    if (init_mode) {
+        rc = rf_jvp_init(&S->work, S->d.time, S->d.p, S->d.u, S->s.sp, S->s.su, S->s.rx, S->s.ry, S->s.rxd);
+    } else {
+        int status = rf_ensure_x(S, fname);
+        if (status > RF_WARNING) return status;
+        rc = rf_jvp(&S->work, S->d.time, S->d.x, S->d.u, S->d.p, S->s.sx, S->s.su, S->s.ry, S->s.rxd);
+    }
+    if (rc != 0) {
+        RF_CORE_ERROR(fname, "the model's directional derivative function failed");
+        return RF_ERROR;
+    }
+    return RF_OK;
+}
+
+/* the sensitivity of unknown vector entry (array, index) after rf_core_jvp */
+RF_MAYBE_UNUSED static double rf_core_sensitivity(const rf_instance_t *S, int array, int index) {
+    switch (array) {
+    case RF_ARRAY_X: return S->s.rx[index];
+    case RF_ARRAY_Y: return S->s.ry[index];
+    default: return S->s.rxd[index];
+    }
+}
+
+/* little-endian integers in a byte buffer (serialized FMU states) */
+RF_MAYBE_UNUSED static void rf_put_u32(unsigned char *b, size_t off, unsigned int v) {
+    b[off] = (unsigned char)(v & 0xffu);
+    b[off + 1] = (unsigned char)((v >> 8) & 0xffu);
+    b[off + 2] = (unsigned char)((v >> 16) & 0xffu);
+    b[off + 3] = (unsigned char)((v >> 24) & 0xffu);
+}
+
+RF_MAYBE_UNUSED static unsigned int rf_get_u32(const unsigned char *b, size_t off) {
+    return (unsigned int)b[off] | ((unsigned int)b[off + 1] << 8) | ((unsigned int)b[off + 2] << 16)
+           | ((unsigned int)b[off + 3] << 24);
+}
+
+RF_MAYBE_UNUSED static void rf_put_u64(unsigned char *b, size_t off, unsigned long long v) {
+    rf_put_u32(b, off, (unsigned int)(v & 0xffffffffu));
+    rf_put_u32(b, off + 4, (unsigned int)(v >> 32));
+}
+
+RF_MAYBE_UNUSED static unsigned long long rf_get_u64(const unsigned char *b, size_t off) {
+    return (unsigned long long)rf_get_u32(b, off) | ((unsigned long long)rf_get_u32(b, off + 4) << 32);
+}
+
+/* serialized layout (the header guards against feeding it to a different FMU, build or format):
+ *   0  char[8]  magic "RFMUSTAT"
+ *   8  uint32   format version
+ *  12  uint32   header size (80)
+ *  16  char[40] GUID of the FMU, NUL padded
+ *  56  uint32   NX, NU, NP, NY
+ *  72  uint64   payload size (sizeof rf_data_t)
+ *  80  payload  raw rf_data_t (host byte order and padding)                                     */
+#define RF_SER_MAGIC "RFMUSTAT"
+#define RF_SER_VERSION 2u
+#define RF_SER_HEADER 80u
+#define RF_SER_GUIDLEN 40u
+#define RF_SER_SIZE ((size_t)RF_SER_HEADER + sizeof(rf_data_t))
+
+RF_MAYBE_UNUSED static void rf_core_serialize(const rf_data_t *d, unsigned char *out) {
+    char guid[RF_SER_GUIDLEN];
+    memset(out, 0, RF_SER_SIZE);
+    memcpy(out, RF_SER_MAGIC, 8);
+    rf_put_u32(out, 8, RF_SER_VERSION);
+    rf_put_u32(out, 12, RF_SER_HEADER);
+    memset(guid, 0, sizeof guid);
+    strncpy(guid, RF_GUID, sizeof guid - 1);
+    memcpy(out + 16, guid, sizeof guid);
+    rf_put_u32(out, 56, (unsigned int)RF_NX);
+    rf_put_u32(out, 60, (unsigned int)RF_NU);
+    rf_put_u32(out, 64, (unsigned int)RF_NP);
+    rf_put_u32(out, 68, (unsigned int)RF_NY);
+    rf_put_u64(out, 72, (unsigned long long)sizeof(rf_data_t));
+    memcpy(out + RF_SER_HEADER, d, sizeof(rf_data_t));
+}
+
+/* checks every header field; on success *d is the payload (machine state not yet checked) */
+RF_MAYBE_UNUSED static int rf_core_deserialize(rf_instance_t *S, const char *fname, const unsigned char *in, size_t size,
+                               rf_data_t *d) {
+    char guid[RF_SER_GUIDLEN + 1];
+    unsigned int n;
+    int i;
+    static const int expect[4] = {RF_NX, RF_NU, RF_NP, RF_NY};
+    static const char *const what[4] = {"states", "inputs", "parameters", "outputs"};
+    if (size < RF_SER_HEADER) {
+        RF_CORE_ERROR(fname, "serialized state has %lu bytes, less than the %u-byte header", (unsigned long)size,
+                      RF_SER_HEADER);
+        return RF_ERROR;
+    }
+    if (memcmp(in, RF_SER_MAGIC, 8) != 0) {
+        RF_CORE_ERROR(fname, "not a robofmu FMU state (bad magic)");
+        return RF_ERROR;
+    }
+    if (rf_get_u32(in, 8) != RF_SER_VERSION || rf_get_u32(in, 12) != RF_SER_HEADER) {
+        RF_CORE_ERROR(fname, "serialization format version %u (header %u bytes) is not supported; expected version %u",
+                      rf_get_u32(in, 8), rf_get_u32(in, 12), RF_SER_VERSION);
+        return RF_ERROR;
+    }
+    memcpy(guid, in + 16, RF_SER_GUIDLEN);
+    guid[RF_SER_GUIDLEN] = '\0';
+    if (strcmp(guid, RF_GUID) != 0) {
+        RF_CORE_ERROR(fname, "state was serialized by an FMU with GUID %s; this FMU has GUID %s", guid, RF_GUID);
+        return RF_ERROR;
+    }
+    for (i = 0; i < 4; i++) {
+        n = rf_get_u32(in, 56 + 4 * (size_t)i);
+        if (n != (unsigned int)expect[i]) {
+            RF_CORE_ERROR(fname, "serialized state has %u %s, this FMU has %d", n, what[i], expect[i]);
+            return RF_ERROR;
+        }
+    }
+    if (rf_get_u64(in, 72) != (unsigned long long)sizeof(rf_data_t) || size != RF_SER_SIZE) {
+        RF_CORE_ERROR(fname, "serialized state has %lu bytes (payload %llu), expected %lu (payload %lu)",
+                      (unsigned long)size, rf_get_u64(in, 72), (unsigned long)RF_SER_SIZE,
+                      (unsigned long)sizeof(rf_data_t));
+        return RF_ERROR;
+    }
+    memcpy(d, in + RF_SER_HEADER, sizeof *d);
+    return RF_OK;
+}
+
+#endif /* RF_CORE_FUNCTIONS */
