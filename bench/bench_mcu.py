@@ -1,21 +1,27 @@
-"""Embedded controller library: flash, RAM, stack, instructions per step on Cortex-M4F / M3 (QEMU).
+"""Embedded controller library: instructions per step, flash, RAM, stack on Cortex-M4F / M3 (QEMU), the
+verdict against a sample rate at a clock frequency, and the closed loop's largest stable sample period.
 
-    python bench/bench_mcu.py [--controller proposed] [--samples 200] [--out DIR] [--stability]
+    python bench/bench_mcu.py [--controller proposed|comparison|both] [--samples 200] [--dt 1e-3]
+                              [--f-cpu 168e6] [--joints 2,3,6] [--no-builds] [--stability] [--config F] [--out DIR]
 
 Method (docs/mcu.md):
-* flash = .text + .rodata + .data of the library's two objects (arm-none-eabi-gcc -O2, sections summed
-  with arm-none-eabi-size -A); the recorded input data and the PIL main are not counted.
-* RAM = .data + .bss of the library (0: everything is in the caller's instance struct) + sizeof(<name>_t).
-* stack: -fstack-usage frames (largest frame, and the sum over every library function = an upper bound
-  of any call chain), and the measured high-water mark of the PIL firmware (stack painted with a
-  pattern at reset, scanned after the run; includes main's own frame).
-* instructions per step: QEMU with `-icount shift=0` advances virtual time 1 ns per guest instruction;
-  SysTick (processor clock) is read around every <name>_step; a 2-instruction loop of 50 000
-  iterations calibrates instructions per tick (40 on mps2: 25 MHz).  These are instructions, not
-  cycles: a Cortex-M4 needs more cycles than instructions (loads, divides, FPU latencies).
-* --stability: bisection of the largest stable sample period with the FMU co-simulation (plain
-  Gauss-Seidel, 40 s paper scenario, plant RK4 with 4 substeps): bounded and max|z1| on [30, 40] s below
-  1e-2 rad (and the stricter 1e-3 rad "still accurate" limit).
+* every build is `robots.mcu.export_mcu(..., measure=True)`: the first --samples samples of the host closed
+  loop (paper scenario; chain3 and the ur5_like URDF arm with their own default trajectory and
+  derived gains, robots/config.py) are replayed on the target in QEMU with `-icount shift=0` (1 ns of virtual time per
+  guest instruction); SysTick (the mps2 processor clock) is read around every <name>_step_u, and a
+  2-instruction loop of 50 000 iterations in the same firmware calibrates instructions per tick (40).
+  These are instructions, not cycles: a Cortex-M needs at least one cycle per instruction.
+  Under -icount the counts are deterministic (no timing noise, so no repeated rounds).
+* flash = .text + .rodata + .data of the library's objects (arm-none-eabi-gcc -O2, arm-none-eabi-size -A);
+  RAM = library .data + .bss (0) + sizeof(<name>_t) + sizeof(<name>_work_t), printed by the firmware;
+  stack = the replay firmware's painted-stack high-water mark (includes its main) and the largest frame
+  of the library (-fstack-usage).
+* verdict (codegen.mcu.Budget.verdict): "fits" if the worst step's instructions are <= 50 % of f_cpu * dt,
+  "tight" up to 100 %, "does not fit" above, at the requested dt and at 1 kHz.
+* --stability: `robots.mcu.stability_limit` for each controller and discretization: bisection to 1 % of
+  the largest sample period at which the host closed loop (paper plant, RK4 with 4 substeps; every input
+  held over the sample, Gauss-Seidel) stays bounded with max|z1| on [30, 40] s below 1e-2 rad, compared
+  with robots.mcu.DT_MAX.
 """
 from __future__ import annotations
 
@@ -26,88 +32,116 @@ import sys
 import tempfile
 import time
 
-from robofmu.codegen import mcu
+from robofmu.robots import mcu
+
+URDF_6 = os.path.join(os.path.dirname(os.path.abspath(mcu.__file__)), "urdfs", "ur5_like.urdf")
 
 
-def bench_one(controller, real, target, work, samples, recording):
-    exp = mcu.export_mcu(controller, real, target, os.path.join(work, "lib"))
-    lib = mcu.compile_library(exp, cross=True, werror=True)
-    sz = mcu.section_sizes(lib["objects"])
-    su = lib["stack_usage"]
-    pil = mcu.run_pil(controller, real, target, work, recording=recording, icount=True, samples=samples)
-    return {
-        "controller": controller, "real": real, "target": target,
-        "flash_bytes": sz["text"] + sz["data"], "lib_data_bss_bytes": sz["data"] + sz["bss"],
-        "instance_bytes": exp.state_bytes(), "ram_bytes": sz["data"] + sz["bss"] + exp.state_bytes(),
-        "sz_w": exp.sizes["sz_w"], "stack_max_frame": max(su.values()), "stack_sum_frames": sum(su.values()),
-        "stack_measured": pil.stack_used, "instructions_per_step": pil.instructions_per_step,
-        "pil_passed": pil.passed, "pil_samples": pil.samples, "pil_max_err_over_tol": pil.max_err_over_tol,
-    }
+def row_text(tag: str, b) -> str:
+    i = b.instructions
+    return (f"{tag:34s} instr/step {i['mean']:8.0f} (min {i['min']:.0f}, max {i['max']:.0f})  flash {b.flash_bytes:6d} B  "
+            f"RAM {b.ram_bytes:6d} B (instance {b.instance_bytes} + work {b.work_bytes})  stack {b.stack_bytes} B  "
+            f"{100 * b.load():4.0f} % of dt at {b.f_cpu / 1e6:g} MHz: {b.verdict()}"
+            + (f"; at 1 kHz: {100 * b.load(1e-3):.0f} %, {b.verdict(1e-3)}" if abs(b.dt - 1e-3) > 1e-15 else ""))
 
 
-def stability(controllers, lo=1e-3, hi=2e-3, tol=0.01, T=40.0, bound=1e-2, discretization="exponential-euler"):
-    from robofmu.cosim.scenario import run_scenario
+def as_dict(tag: str, exp) -> dict:
+    b = exp.budget
+    return {"build": tag, "controller": exp.controller, "real": exp.real, "target": exp.target, "joints": exp.n,
+            "nx": exp.sizes["nx"], "sz_w": exp.sizes["sz_w"], "instructions_per_step": b.instructions,
+            "instructions_per_tick": b.instructions_per_tick, "samples": b.samples, "flash_bytes": b.flash_bytes,
+            "ram_bytes": b.ram_bytes, "instance_bytes": b.instance_bytes, "work_bytes": b.work_bytes,
+            "stack_measured": b.stack_bytes, "stack_max_frame": b.stack_max_frame, "dt": b.dt, "f_cpu": b.f_cpu,
+            "load": b.load(), "verdict": b.verdict(), "load_1khz": b.load(1e-3), "verdict_1khz": b.verdict(1e-3)}
 
+
+def builds(controllers, samples, dt, f_cpu, work, config):
+    rows = []
+    for controller in controllers:
+        for real in ("float", "double"):
+            for target in ("cortex-m4f", "cortex-m3"):
+                t0 = time.time()
+                exp = mcu.export_mcu(controller, real, target, os.path.join(work, f"{controller}_{real}_{target}"),
+                                     config=config, dt=dt, measure=True, f_cpu=f_cpu, budget_samples=samples)
+                tag = f"{controller} {real} {target}"
+                print(row_text(tag, exp.budget) + f"  [{time.time() - t0:.0f} s]", flush=True)
+                rows.append(as_dict(tag, exp))
+    return rows
+
+
+def joints(counts, samples, dt, f_cpu, work):
+    from robofmu.robots.config import config_from_dict
+    from robofmu.robots.controllers import controller_config
+    from robofmu.robots.urdf import load_urdf
+
+    rows = []
+    for n in counts:
+        if n == 2:
+            cfg, what = None, "paper 2-link"
+        elif n == 3:
+            cfg, what = config_from_dict({"arm": {"preset": "chain3"}}), "chain3 planar"
+        elif n == 6:
+            cfg, what = config_from_dict({"robot": {"urdf": URDF_6}}), "ur5_like URDF ([robot] urdf)"
+        elif n == -6:  # the same arm as a ControllerConfig: no plant, so the inputs stay at their start values
+            cfg, what = controller_config("proposed", arm=load_urdf(URDF_6)), "ur5_like URDF (inputs at start values)"
+        else:
+            print(f"  (no arm with {n} joints in this benchmark)")
+            continue
+        t0 = time.time()
+        exp = mcu.export_mcu("proposed", "float", "cortex-m4f", os.path.join(work, f"joints{n}"), config=cfg, dt=dt,
+                             discretization="exponential-euler", measure=True, f_cpu=f_cpu, budget_samples=samples)
+        tag = f"proposed float M4F, {abs(n)} joints"
+        print(row_text(tag, exp.budget) + f"  [{what}; {time.time() - t0:.0f} s]", flush=True)
+        rows.append({**as_dict(tag, exp), "arm": what})
+    return rows
+
+
+def stability(controllers, config):
     out = {}
-    for kind in controllers:
-        def trial(h):
-            k = round(T / h)
-            h = T / k
-            d = tempfile.mkdtemp()
-            p = os.path.join(d, "s.toml")
-            with open(p, "w") as fh:
-                fh.write(f'[scenario]\nstop_time = {T}\nstep = {h!r}\nordering = "gauss-seidel"\n'
-                         f'output_interval = {h!r}\nplots = []\n[build.plant]\nsubsteps = 4\n'
-                         f'[build.controller]\ndiscretization = "{discretization}"\n'
-                         f'[controllers.{kind}]\nkind = "{kind}"\n')
-            r = run_scenario(p, d, progress=False, quiet=True)
-            s = r.summary["controllers"][kind]
-            z = (s.get("metrics") or {}).get("max_abs_z1_30_40")
-            ok = bool(s["complete"]) and z is not None and max(z) < bound
-            print(f"  {kind} h = {h:.6g}: complete {s['complete']}, max|z1|[30,40] = {z}, ok {ok}", flush=True)
-            return ok, h
-
-        a, b = lo, hi
-        ok, a = trial(a)
-        while (b - a) / a > tol:
-            ok, h = trial(0.5 * (a + b))
-            if ok:
-                a = h
-            else:
-                b = h
-        out[kind] = {"discretization": discretization, "stable": a, "unstable": b,
-                     "exported_limit": mcu.DT_MAX[(kind, discretization)]}
+    for controller in controllers:
+        for d in mcu.DISCRETIZATIONS:
+            t0 = time.time()
+            r = mcu.stability_limit(controller, config, d, log=lambda s: print(s, flush=True))
+            key = f"{controller}, {d}"
+            lim = mcu.DT_MAX.get((controller, d))
+            r["dt_max"] = lim
+            r["dt_max_holds"] = bool(lim is not None and r["stable"] is not None and lim <= r["stable"])
+            print(f"{key}: largest stable {r['stable']}, first unstable {r['unstable']}; DT_MAX {lim} "
+                  f"{'holds' if r['dt_max_holds'] else 'DOES NOT HOLD'}  [{time.time() - t0:.0f} s]", flush=True)
+            out[key] = r
     return out
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--controller", default="proposed", choices=mcu.CONTROLLERS)
-    ap.add_argument("--samples", type=int, default=200)
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--controller", default="proposed", choices=mcu.CONTROLLERS + ("both",))
+    ap.add_argument("--samples", type=int, default=200, help="closed-loop samples replayed per build")
+    ap.add_argument("--dt", type=float, default=1e-3, help="requested sample period [s]")
+    ap.add_argument("--f-cpu", type=float, default=mcu.F_CPU_DEFAULT, help="clock frequency of the verdict [Hz]")
+    ap.add_argument("--joints", default="2,3,6", help="joint counts for the proposed float M4F builds: 2 paper, 3 chain3, "
+                                                   "6 ur5_like URDF, -6 the same as a ControllerConfig ('' = none)")
+    ap.add_argument("--no-builds", action="store_true", help="skip the real x target table")
+    ap.add_argument("--stability", action="store_true", help="re-measure the largest stable sample periods")
+    ap.add_argument("--config", default=None, help="build configuration TOML (default: the paper preset)")
     ap.add_argument("--out", default=None)
-    ap.add_argument("--stability", action="store_true")
     a = ap.parse_args(argv)
     work = a.out or tempfile.mkdtemp(prefix="bench_mcu_")
-    rec = mcu.record_closed_loop(a.controller, t_end=a.samples * 1e-3)
-    rows = []
-    for real in ("float", "double"):
-        for target in ("cortex-m4f", "cortex-m3"):
-            t0 = time.time()
-            row = bench_one(a.controller, real, target, os.path.join(work, f"{real}_{target}"), a.samples, rec)
-            row["wall_s"] = round(time.time() - t0, 1)
-            rows.append(row)
-            ips = row["instructions_per_step"]
-            print(f"{a.controller:10s} {real:6s} {target:10s} flash {row['flash_bytes']:6d} B  RAM {row['ram_bytes']:6d} B "
-                  f"(instance {row['instance_bytes']} B)  stack frame max {row['stack_max_frame']} B, sum {row['stack_sum_frames']} B, "
-                  f"measured {row['stack_measured']} B  instr/step mean {ips['mean']:.0f} (min {ips['min']:.0f}, max {ips['max']:.0f})  "
-                  f"PIL ok {row['pil_passed']}", flush=True)
-    result = {"rows": rows}
+    os.makedirs(work, exist_ok=True)
+    controllers = mcu.CONTROLLERS if a.controller == "both" else (a.controller,)
+    print(f"load average {os.getloadavg()}; QEMU -icount instruction counts are deterministic", flush=True)
+    result = {}
+    if not a.no_builds:
+        result["builds"] = builds(controllers, a.samples, a.dt, a.f_cpu, work, a.config)
+    counts = [int(c) for c in a.joints.split(",") if c.strip()]
+    if counts:
+        result["joints"] = joints(counts, a.samples, a.dt, a.f_cpu, work)
     if a.stability:
-        result["stability"] = stability(mcu.CONTROLLERS)
-        print(json.dumps(result["stability"], indent=2))
-    with open(os.path.join(work, "bench_mcu.json"), "w") as fh:
+        result["stability"] = stability(controllers, a.config)
+    print(f"load average {os.getloadavg()}")
+    path = os.path.join(work, "bench_mcu.json")
+    with open(path, "w") as fh:
         json.dump(result, fh, indent=2)
-    print(f"wrote {os.path.join(work, 'bench_mcu.json')}")
+    print(f"wrote {path}")
     return 0
 
 

@@ -1,6 +1,14 @@
-"""Embedded C export (codegen/mcu.py): host library == Block, warning-clean cross builds, QEMU PIL, bad inputs."""
+"""Microcontroller library (codegen/mcu.py: any Block; robots/mcu.py: the paper's controllers).
+
+Host library == Block (bit for bit in double), float within its derived tolerance, non-finite inputs and
+results refused with the state untouched (also under -ffast-math, gcc and clang), warning-clean cross
+builds (arm-none-eabi-gcc and clang, -Wconversion), QEMU PIL replay and closed loop, the measured budget
+at export, generality (a PID model, the 3-link chain, a 6-joint URDF arm), the integration snippets.
+"""
 from __future__ import annotations
 
+import ctypes
+import os
 import re
 import shutil
 import subprocess
@@ -8,85 +16,166 @@ import subprocess
 import numpy as np
 import pytest
 
-from robofmu.codegen import mcu
-from robofmu.cosim.cli import main as cli_main
+from robofmu.codegen import mcu as G
 from robofmu.codegen.errors import RobofmuError
+from robofmu.cosim.cli import main as cli_main
+from robofmu.robots import mcu
 
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
 HAVE_ARM = shutil.which("arm-none-eabi-gcc") is not None
 HAVE_QEMU = shutil.which("qemu-system-arm") is not None
-needs_arm = pytest.mark.skipif(not HAVE_ARM, reason="arm-none-eabi-gcc not installed (" + mcu.INSTALL_HINT + ")")
+HAVE_CLANG = shutil.which("clang") is not None
+needs_arm = pytest.mark.skipif(not HAVE_ARM, reason="arm-none-eabi-gcc not installed (" + G.INSTALL_HINT + ")")
 needs_qemu = pytest.mark.skipif(not (HAVE_ARM and HAVE_QEMU),
-                                reason="arm-none-eabi-gcc / qemu-system-arm not installed (" + mcu.INSTALL_HINT + ")")
+                                reason="arm-none-eabi-gcc / qemu-system-arm not installed (" + G.INSTALL_HINT + ")")
+needs_clang = pytest.mark.skipif(not HAVE_CLANG, reason="clang not installed (" + G.CLANG_HINT + ")")
 
 
 @pytest.fixture(scope="module")
 def recording():
-    """2 s at 1 kHz of (t, q, qd, tau) from the host closed loop (paper scenario, Gauss-Seidel ZOH)."""
+    """2 s at 1 kHz of the host closed loop (paper scenario, Gauss-Seidel, every input held)."""
     return mcu.record_closed_loop("proposed", t_end=2.0, dt=1e-3)
 
 
-def _host_replay(exp, rec):
-    hc = mcu.HostController(exp)
-    assert hc.init(rec.q[0], rec.qd[0]) == 0
+@pytest.fixture(scope="module")
+def libs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("libs")
+    return {real: mcu.export_mcu("proposed", real, "cortex-m4f", str(d / real), compile_check=False)
+            for real in ("double", "float")}
+
+
+def _replay(h, t, U, dt):
+    assert h.init(U[0]) == 0
     out = []
-    for k in range(len(rec.t)):
-        rc, tau = hc.step(rec.q[k], rec.qd[k], rec.t[k], rec.dt)
-        assert rc == 0
-        out.append(tau)
+    for k in range(len(t)):
+        rc, y = h.step(t[k], dt, U[k])
+        assert rc == 0, (k, rc)
+        out.append(y)
     return np.array(out)
 
 
-def test_host_double_library_equals_block(tmp_path, recording):
-    exp = mcu.export_mcu("proposed", "double", "cortex-m4f", tmp_path, compile_check=False)
-    tau = _host_replay(exp, recording)
-    rel = np.abs(tau - recording.tau).max(axis=1) / np.maximum(np.abs(recording.tau).max(axis=1), 1.0)
-    assert rel.max() <= 1e-12
-    # the recorded closed loop is the controller FMU's co-simulation: it tracks
+def test_host_double_library_equals_block(libs, recording):
+    exp = libs["double"]
+    assert [s.name for s in exp.block.inputs] == ["q", "qd", "xd", "xd_dot", "xd_ddot"]
+    h0 = mcu.HostLibrary(exp.lib)
+    y = _replay(h0, recording.t, recording.u, recording.dt)
+    rel = np.abs(y - recording.y).max(axis=1) / np.maximum(np.abs(recording.y).max(axis=1), 1.0)
+    assert rel.max() <= 1e-12, rel.max()  # measured 0.0: every output, every sample
     assert np.abs(recording.tau[:100]).max() > 50  # the paper's initial torque transient (108 N.m)
+    # the two halves of _step_u compute what it computes
+    h = mcu.HostLibrary(exp.lib, so_path=h0.dll._name)
+    assert h.init(recording.u[0]) == 0
+    for k in range(5):
+        rc, yk = h.output(recording.t[k], recording.u[k])
+        assert rc == 0 and np.array_equal(yk, y[k])
+        assert h.update(recording.t[k], recording.dt, recording.u[k]) == 0
+    assert np.array_equal(h.state(), recording.X[5])
 
 
-def test_host_float_library_within_tolerance(tmp_path, recording):
-    exp = mcu.export_mcu("proposed", "float", "cortex-m4f", tmp_path, compile_check=False)
-    rec = recording
-    sub = mcu.Recording(rec.t[:500], rec.q[:500], rec.qd[:500], rec.tau[:500], rec.dt, rec.X[:500])
-    tau = _host_replay(exp, mcu.Recording(*(np.asarray(a, dtype=np.float32).astype(float) if i < 3 else a
-                                            for i, a in enumerate((sub.t, sub.q, sub.qd, sub.tau))), sub.dt))
-    _, _, _, ref, tol = mcu.reference_for(exp, sub)
-    assert np.all(np.abs(tau - ref).max(axis=1) <= tol)
+def test_host_float_library_within_tolerance(libs, recording):
+    exp = libs["float"]
+    sub = recording.head(500)
+    t, U, dt, tau_ref, tol = mcu.reference_for(exp, sub)
+    tau = _replay(mcu.HostLibrary(exp.lib), t, U, dt)[:, :2]
+    err = np.abs(tau - tau_ref).max(axis=1)
+    assert np.all(err <= tol), (err / tol).max()
+    assert err.max() > 0  # it is float: not the double result
 
 
-def test_float_source_uses_float_math(tmp_path):
-    exp = mcu.export_mcu("proposed", "float", "cortex-m4f", tmp_path, compile_check=False)
-    src = open(exp.files[2]).read()
+def test_generated_text(libs):
+    src = open(libs["float"].files[2]).read()
     code = re.sub(r"/\*.*?\*/", "", src, flags=re.S)
     assert re.search(r"(?<![\w.])(exp|sin|cos|sqrt|fabs|fmax|fmin)\(", code) is None
-    assert "expf(" in code and "sinf(" in code
-    lib = re.sub(r"/\*.*?\*/", "", open(exp.files[1]).read() + open(exp.files[0]).read(), flags=re.S)
-    for bad in ("malloc", "printf", "stdio.h", "stdlib.h"):
+    assert "expf(" in code
+    lib = re.sub(r"/\*.*?\*/", "", open(libs["float"].files[1]).read() + open(libs["float"].files[0]).read(), flags=re.S)
+    for bad in ("malloc", "printf", "stdio.h", "stdlib.h", "!= v"):
         assert bad not in lib + code
+    header = open(libs["float"].files[0]).read()
+    assert "exponential Euler" in header and "RK4" not in header  # the library's own discretization
+    assert "#define RF_PROPOSED_DT_MAX 0.00139" in header
+    sig = ("int rf_proposed_step(rf_proposed_t *c, rf_proposed_work_t *work, rf_proposed_real t, rf_proposed_real dt, "
+           "const rf_proposed_real q[2], const rf_proposed_real qd[2], const rf_proposed_real xd[2], "
+           "const rf_proposed_real xd_dot[2], const rf_proposed_real xd_ddot[2], rf_proposed_real tau[2]);")
+    assert sig in header
+    files = {os.path.basename(f) for f in libs["float"].files}
+    assert {"README.md", "example_main.c", "rf_proposed.cmake", "rf_proposed.mk"} <= files
+    # the 16 KB RAM goal for one proposed controller (instance + work buffer, float, 32-bit target)
+    assert libs["float"].lib.ram_bytes() <= 16384
 
 
-@pytest.mark.parametrize("real", ["float", "double"])
-def test_host_gcc_warning_clean(tmp_path, real):
-    exp = mcu.export_mcu("comparison", real, "cortex-m3", tmp_path, compile_check=False)
-    out = mcu.compile_library(exp, cross=False, werror=False)
-    assert out["warnings"] == ""
+def test_fast_math_defeats_the_naive_nan_check(tmp_path):
+    """Why the library tests exponent bits: `v != v` is folded to 0 under -ffast-math."""
+    (tmp_path / "n.c").write_text("int naive_isnan(double v) { return v != v; }\n")
+    for cc in ["gcc"] + (["clang"] if HAVE_CLANG else []):
+        so = tmp_path / f"n_{cc}.so"
+        subprocess.run([cc, "-O2", "-ffast-math", "-fPIC", "-shared", str(tmp_path / "n.c"), "-o", str(so)], check=True)
+        f = ctypes.CDLL(str(so)).naive_isnan
+        f.argtypes = [ctypes.c_double]
+        assert f(float("nan")) == 0, cc
+
+
+@pytest.mark.parametrize("real,compiler,flags", [
+    ("double", "gcc", ()), ("float", "gcc", ("-ffast-math",)),
+    pytest.param("double", "clang", ("-ffast-math",), marks=needs_clang)])
+def test_nonfinite_refused_state_untouched(libs, recording, real, compiler, flags):
+    exp = libs[real]
+    h = mcu.HostLibrary(exp.lib, compiler=compiler, extra=flags)
+    twin = mcu.HostLibrary(exp.lib, so_path=h.dll._name)
+    rec = recording
+    U = rec.u.astype(np.float32).astype(float) if real == "float" else rec.u
+    assert h.init(U[0]) == 0 and twin.init(U[0]) == 0
+    for k in range(50):
+        assert h.step(rec.t[k], rec.dt, U[k])[0] == 0 and twin.step(rec.t[k], rec.dt, U[k])[0] == 0
+    k, t, dt = 50, rec.t[50], rec.dt
+    before = h.snapshot()
+    checks = 0
+    for bad in (np.inf, -np.inf, np.nan):
+        for i in (0, 3, 4, 9):  # q[1], qd[2], xd[1], xd_ddot[2]
+            u = U[k].copy()
+            u[i] = bad
+            assert h.step(t, dt, u)[0] == G_ERR["input"], (bad, i)
+            assert h.output(t, u)[0] == G_ERR["input"] and h.update(t, dt, u) == G_ERR["input"]
+            checks += 3
+        assert h.step(bad, dt, U[k])[0] == G_ERR["input"]
+        assert h.step(t, bad, U[k])[0] == G_ERR["dt"]
+        checks += 2
+    for d in (0.0, -dt, 2e-3):  # dt <= 0, dt > DT_MAX
+        assert h.step(t, d, U[k])[0] == G_ERR["dt"]
+    # finite inputs whose results overflow: refused as a non-finite result
+    huge = np.full(U.shape[1], 1e37 if real == "float" else 1e307)
+    assert h.step(t, dt, huge)[0] == G_ERR["output"]
+    assert h.snapshot() == before, "a refused call changed the instance"
+    # and the run goes on exactly as the twin's, which never saw a bad call
+    for k in range(50, 60):
+        a, b = h.step(rec.t[k], rec.dt, U[k]), twin.step(rec.t[k], rec.dt, U[k])
+        assert a[0] == 0 and np.array_equal(a[1], b[1])
+    assert checks == 42
+
+
+G_ERR = {"input": -3, "dt": -2, "output": -4}
 
 
 @needs_arm
 @pytest.mark.parametrize("real,target", [("float", "cortex-m4f"), ("float", "cortex-m3"), ("double", "cortex-m4f")])
-def test_cross_warning_clean_static_only(tmp_path, real, target):
-    exp = mcu.export_mcu("proposed", real, target, tmp_path)  # compile_check raises on any warning
-    lib = mcu.compile_library(exp, cross=True, werror=True)
+def test_cross_warning_clean_static_only(libs, tmp_path, real, target):
+    exp = libs[real]
+    lib = mcu.compile_library(exp.lib, "arm-gcc", target, werror=True, obj_dir=str(tmp_path / "gcc"))
+    ex = mcu.compile_library(exp.lib, "arm-gcc", target, werror=True, obj_dir=str(tmp_path / "ex"),
+                             files=[exp.lib.files["example"]])
+    assert ex["objects"]
+    if HAVE_CLANG:  # -Wconversion -Werror with clang too
+        mcu.compile_library(exp.lib, "arm-clang", target, werror=True, obj_dir=str(tmp_path / "clang"))
     undefined = set()
     for o in lib["objects"]:
         r = subprocess.run(["arm-none-eabi-nm", "-u", o], capture_output=True, text=True, check=True)
         undefined |= {line.split()[-1] for line in r.stdout.splitlines() if line.strip()}
     assert not undefined & {"malloc", "free", "calloc", "realloc", "printf", "puts", "fopen", "sbrk", "_sbrk"}
     if real == "float":
+        assert "expf" in undefined
         assert not undefined & {"exp", "sin", "cos", "sqrt", "__aeabi_d2f", "__aeabi_f2d", "__aeabi_dmul"}
     sz = mcu.section_sizes(lib["objects"])
-    assert sz["data"] == 0 and sz["bss"] == 0  # all state lives in the caller's instance struct
+    assert sz["data"] == 0 and sz["bss"] == 0  # all state lives in the caller's instance and work buffer
 
 
 @needs_qemu
@@ -96,9 +185,53 @@ def test_qemu_pil(tmp_path, recording, real, target):
     r = mcu.run_pil("proposed", real, target, str(tmp_path), recording=recording)
     assert r.samples == 2000
     assert r.returncode == 0, (r.info, r.max_err_over_tol)
-    assert r.max_err_over_tol <= 1.0
+    assert r.max_err_over_tol <= 1.0  # measured: double 0.0071, float 0.28
+    assert r.hardening["hardening_fails"] == 0 and r.hardening["hardening_checks"] == 35
+    assert r.hardening["huge_input_rc"] == -4  # the largest finite inputs overflow: refused, state kept
+    assert r.passed
     if real == "double":
-        assert r.max_rel_err <= 1e-12
+        assert r.max_rel_err <= 1e-12  # measured 7.1e-15 (newlib's libm against glibc's)
+
+
+@needs_qemu
+def test_qemu_pil_fast_math(tmp_path, recording):
+    """The library built with -ffast-math: the on-target checks still refuse Inf and NaN."""
+    r = mcu.run_pil("proposed", "float", "cortex-m4f", str(tmp_path), recording=recording, samples=300,
+                    extra_cflags=("-ffast-math",))
+    assert r.returncode == 0 and r.hardening["hardening_fails"] == 0 and r.hardening["hardening_checks"] == 35
+    assert r.max_err_over_tol <= 1.0
+
+
+@needs_qemu
+def test_qemu_closed_loop_float_m4f(tmp_path):
+    """Plant on the host, float controller in QEMU, 2 s: tracks like the all-host (double) loop."""
+    r = mcu.run_pil_closed_loop("proposed", "float", "cortex-m4f", str(tmp_path), t_end=2.0)
+    assert r["returncode"] == 0
+    assert r["max_abs_dq"] < 1e-8  # measured 3.2e-9 rad
+    for a, b in zip(r["max_abs_z1_target_late"], r["max_abs_z1_host_late"]):
+        assert abs(a - b) <= 0.01 * b
+
+
+@needs_qemu
+def test_export_measures_the_budget(tmp_path):
+    exp = mcu.export_mcu("proposed", "float", "cortex-m4f", str(tmp_path), measure=True, budget_samples=50)
+    b = exp.budget
+    assert b.samples == 50 and abs(b.instructions_per_tick - 40.0) < 0.5  # calibrated: SysTick at 25 MHz
+    assert 10e3 < b.instructions["mean"] < 60e3  # measured 25.3k
+    assert b.ram_bytes <= 16384 and b.instance_bytes + b.work_bytes == exp.lib.ram_bytes()
+    assert b.flash_bytes < 64 * 1024
+    assert b.verdict() == "fits" and b.fits(1e-3, 168e6)
+    assert "instructions per step" in open(exp.files[4]).read()  # README.md carries the numbers
+
+
+@needs_qemu
+def test_cli_warns_when_the_budget_does_not_fit(tmp_path, capsys):
+    assert cli_main(["mcu", "--controller", "comparison", "--real", "float", "--target", "cortex-m3",
+                     "--out", str(tmp_path)]) == 0
+    cap = capsys.readouterr()
+    assert "rf_comparison.h" in cap.out and "flash" in cap.out and "instructions per step" in cap.out
+    assert "WARNING" in cap.err and "does not fit" in cap.err  # soft float: ~0.2 M instructions > 168 k cycles
+    assert cli_main(["mcu", "--controller", "proposed", "--dt", "0.01", "--out", str(tmp_path)]) == 2
 
 
 @pytest.mark.parametrize("kw,exc,words", [
@@ -108,6 +241,9 @@ def test_qemu_pil(tmp_path, recording, real, target):
     ({"dt": 2e-3}, mcu.McuStabilityError, "unstable"),
     ({"dt": 0.0}, mcu.McuInputError, "dt"),
     ({"dt": float("nan")}, mcu.McuInputError, "dt"),
+    ({"discretization": "bdf"}, mcu.McuInputError, "discretization"),
+    ({"name": "int"}, mcu.McuInputError, "name"),
+    ({"f_cpu": -1.0}, mcu.McuInputError, "f_cpu"),
 ])
 def test_bad_inputs(tmp_path, kw, exc, words):
     args = {"controller": "proposed", "real": "float", "target": "cortex-m4f", "out_dir": str(tmp_path),
@@ -116,60 +252,158 @@ def test_bad_inputs(tmp_path, kw, exc, words):
     with pytest.raises(exc) as ei:
         mcu.export_mcu(**args)
     assert isinstance(ei.value, RobofmuError)
-    assert words in str(ei.value)
+    assert words in str(ei.value) and "\n" not in str(ei.value)
 
 
 def test_missing_toolchain_is_clear(monkeypatch, tmp_path):
-    monkeypatch.setattr(mcu.shutil, "which", lambda tool: None)
+    monkeypatch.setattr(G.shutil, "which", lambda tool: None)
     with pytest.raises(mcu.McuToolchainError, match="apt-get install -y gcc-arm-none-eabi"):
         mcu.export_mcu("proposed", "float", "cortex-m4f", str(tmp_path))
 
 
-def test_library_rejects_bad_dt_and_nan(tmp_path):
-    exp = mcu.export_mcu("proposed", "double", "cortex-m4f", tmp_path, compile_check=False)
-    hc = mcu.HostController(exp)
-    assert hc.init([0.0, 0.14], [0.07, 0.0]) == 0
-    assert hc.step([0.0, 0.14], [0.07, 0.0], 0.0, 2e-3)[0] == -2
-    assert hc.step([0.0, 0.14], [0.07, 0.0], 0.0, 0.0)[0] == -2
-    assert hc.step([float("nan"), 0.14], [0.07, 0.0], 0.0, 1e-3)[0] == -3
-    assert hc.step([0.0, 0.14], [0.07, 0.0], 0.0, 1e-3)[0] == 0
+def test_dt_max_only_for_the_measured_configuration(tmp_path):
+    from robofmu.robots.config import config_from_dict
+
+    assert mcu.DT_MAX[("proposed", "exponential-euler")] == 1.39e-3
+    c3 = config_from_dict({"arm": {"preset": "chain3"}})
+    assert not mcu.is_paper_config(c3) and mcu.is_paper_config(mcu.with_discretization(mcu.BuildConfig(), "rk4"))
+    exp = mcu.export_mcu("proposed", "double", "cortex-m4f", str(tmp_path), config=c3, dt=1.5e-3, compile_check=False)
+    assert exp.dt_max == 1.5e-3  # not measured for this arm: only the exported period is accepted
+    assert "no stability limit measured" in open(exp.files[0]).read()
 
 
-def test_cli(tmp_path, capsys):
-    if not HAVE_ARM:
-        assert cli_main(["mcu", "--controller", "proposed", "--out", str(tmp_path)]) == 2
-        return
-    assert cli_main(["mcu", "--controller", "comparison", "--real", "float", "--target", "cortex-m3", "--out", str(tmp_path)]) == 0
-    out = capsys.readouterr().out
-    assert "rf_comparison.h" in out and "flash" in out
-    assert cli_main(["mcu", "--controller", "proposed", "--dt", "0.01", "--out", str(tmp_path)]) == 2
+def test_stability_limits_hold():
+    """The closed loop is stable at DT_MAX and unstable at 1.5 ms (bench/bench_mcu.py --stability bisects)."""
+    for controller in mcu.CONTROLLERS:
+        sim = mcu.ClosedLoopSim(controller, None, "exponential-euler", mcu.STABILITY_PLANT_SUBSTEPS)
+        lim = mcu.DT_MAX[(controller, "exponential-euler")]
+        assert mcu.closed_loop_ok(controller, 40.0 / round(40.0 / lim), sim=sim)[0], controller
+        assert not mcu.closed_loop_ok(controller, 1.5e-3, sim=sim)[0], controller
 
 
-@needs_qemu
-def test_qemu_closed_loop_float_m4f(tmp_path):
-    """Plant on the host, float controller in QEMU, 2 s: tracks like the all-host (double) loop."""
-    r = mcu.run_pil_closed_loop("proposed", "float", "cortex-m4f", str(tmp_path), t_end=2.0)
-    assert r["returncode"] == 0
-    assert r["max_abs_dq"] < 1e-6  # measured 7.2e-9 rad
-    for a, b in zip(r["max_abs_z1_target_late"], r["max_abs_z1_host_late"]):
-        assert abs(a - b) <= 0.01 * b  # measured 1e-5 relative
+# ---------------------------------------------------------------------------------------------
+# generality: any Block
 
 
-def test_exponential_euler_fmu_variant_computes_what_the_library_computes(tmp_path, recording):
-    """The microcontroller's discretization as a controller FMU: co-simulated through fmpy (Gauss-Seidel,
-    1 ms, as the library runs), its tau equals the host closed loop the PIL tests replay."""
-    from robofmu.cosim.scenario import run_scenario
+def _block_replay(block, t, U, dt):
+    p = block.p0()
+    x = np.asarray(block.init(p, U[0])).ravel()
+    Y = []
+    for k in range(len(t)):
+        Y.append(np.asarray(block.output(t[k], x, U[k], p)).ravel())
+        x = np.asarray(block.step(t[k], dt, x, U[k], p)).ravel()
+    return np.array(Y), x
 
-    assert mcu.mcu_block("proposed").options["discretization"] == "exponential-euler"
+
+def test_general_block_pid(tmp_path):
+    """examples/pid.py (an SX Model, scalar signals): the library computes the Block, bit for bit."""
+    from robofmu.codegen.loader import load_model
+
+    blk = load_model(os.path.join(ROOT, "examples", "pid.py")).compile()
+    lib = G.export_library(blk, "double", str(tmp_path / "pid"), dt=1e-3)
+    K = 300
+    t = np.arange(K) * 1e-3
+    U = np.column_stack([1.0 + 0.5 * np.sign(np.sin(7 * t)), 0.8 * np.sin(3 * t)])  # w_ref, w (saturates)
+    h = G.HostLibrary(lib)
+    y = _replay(h, t, U, 1e-3)
+    ref, x = _block_replay(blk, t, U, 1e-3)
+    assert np.abs(ref[:, 2]).max() == 1.0  # the saturation is exercised
+    assert np.array_equal(y, ref) and np.array_equal(h.state(), x)
+    header = open(lib.files["header"]).read()
+    assert "int pid_step(pid_t *c, pid_work_t *work, pid_real t, pid_real dt, pid_real w_ref, pid_real w, pid_real *V);" in header
+    assert "no PID_DT_MAX" in header
+    if HAVE_ARM:
+        flt = G.export_library(blk, "float", str(tmp_path / "pidf"), dt=1e-3)
+        G.compile_library(flt, "arm-gcc", "cortex-m3", werror=True)
+        G.compile_library(flt, "arm-gcc", "cortex-m3", werror=True, files=[flt.files["example"]],
+                          obj_dir=str(tmp_path / "ex"))
+        if HAVE_CLANG:
+            G.compile_library(flt, "arm-clang", "cortex-m3", werror=True)
+
+
+@pytest.mark.parametrize("controller", mcu.CONTROLLERS)
+def test_chain3(tmp_path, controller):
+    """The 3-link planar chain ([arm] preset = "chain3"): host library == Block over its closed loop."""
+    from robofmu.robots.config import config_from_dict
+
+    c3 = config_from_dict({"arm": {"preset": "chain3"}, "plant": {"q0": [0.3, -0.2, 0.1]}})
+    rec = mcu.record_closed_loop(controller, c3, t_end=0.2, dt=1e-3)
+    exp = mcu.export_mcu(controller, "double", "cortex-m4f", str(tmp_path), config=c3, compile_check=False)
+    assert exp.n == 3 and exp.sizes["nu"] == 15
+    y = _replay(mcu.HostLibrary(exp.lib), rec.t, rec.u, rec.dt)
+    rel = np.abs(y - rec.y).max(axis=1) / np.maximum(np.abs(rec.y).max(axis=1), 1.0)
+    assert rel.max() <= 1e-12 and np.abs(rec.tau).max() > 1.0
+
+
+def test_urdf_6_joints(tmp_path):
+    """A 6-joint URDF arm (robots/urdfs/ur5_like.urdf) through a ControllerConfig."""
+    from robofmu.robots.controllers import controller_config
+    from robofmu.robots.urdf import load_urdf
+
+    arm = load_urdf(os.path.join(ROOT, "robots", "urdfs", "ur5_like.urdf"))
+    cc = controller_config("proposed", arm=arm, discretization="exponential-euler")
+    exp = mcu.export_mcu("proposed", "double", "cortex-m4f", str(tmp_path), config=cc, compile_check=False)
+    assert exp.n == 6 and exp.sizes["nu"] == 30
+    K = 20
+    t = np.arange(K) * 1e-3
+    rng = np.random.default_rng(1)
+    U = 0.3 * rng.standard_normal((K, 30))
+    y = _replay(mcu.HostLibrary(exp.lib), t, U, 1e-3)
+    ref, _ = _block_replay(exp.block, t, U, 1e-3)
+    assert np.abs(y - ref).max() <= 1e-12 * max(1.0, np.abs(ref).max())
+
+
+def test_integration_snippets_build(tmp_path):
+    """The folder drops into a CMake and a Makefile project: both build example_main.c with the library."""
+    from robofmu.codegen.loader import load_model
+
+    blk = load_model(os.path.join(ROOT, "examples", "pid.py")).compile()
+    lib = G.export_library(blk, "float", str(tmp_path / "pid"), dt=1e-3)
+    proj = tmp_path / "cmake"
+    proj.mkdir()
+    (proj / "CMakeLists.txt").write_text(
+        "cmake_minimum_required(VERSION 3.13)\nproject(fw C)\n"
+        f"include({lib.files['cmake']})\nadd_executable(fw {lib.files['example']})\n"
+        "target_compile_options(fw PRIVATE -Wall -Wextra -Werror)\ntarget_link_libraries(fw PRIVATE pid)\n")
+    if shutil.which("cmake"):
+        for cmd in (["cmake", "-S", str(proj), "-B", str(proj / "build")], ["cmake", "--build", str(proj / "build")]):
+            r = subprocess.run(cmd, capture_output=True, text=True)
+            assert r.returncode == 0, r.stdout + r.stderr
+        assert (proj / "build" / "fw").is_file()
+    mk = tmp_path / "make"
+    mk.mkdir()
+    (mk / "Makefile").write_text(
+        f"include {lib.files['make']}\nC_SOURCES = {lib.files['example']} $(PID_SRCS)\n"
+        "fw: $(C_SOURCES)\n\t$(CC) -std=c99 -O2 -Wall -Wextra -Werror $(PID_INC) $(PID_CFLAGS) $(C_SOURCES) -o fw $(PID_LIBS)\n")
+    r = subprocess.run(["make", "-C", str(mk), "fw"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "PID_CFLAGS" in open(lib.files["readme"]).read()
+
+
+# ---------------------------------------------------------------------------------------------
+# the library's discretization as an FMU
+
+
+def test_exponential_euler_fmu_computes_what_the_library_computes(tmp_path, recording):
+    """The exponential-Euler controller FMU co-simulated through the cosim master (Gauss-Seidel, 1 ms):
+    its tau equals the host closed loop the PIL tests replay (and the library computes, above)."""
+    from robofmu.cosim.scenario import run
+
+    conns = ", ".join(f'"{a} -> {b}"' for a, b in [
+        ("trajectory.xd", "proposed.xd"), ("trajectory.xd_dot", "proposed.xd_dot"),
+        ("trajectory.xd_ddot", "proposed.xd_ddot"), ("plant.q", "proposed.q"), ("plant.qd", "proposed.qd"),
+        ("proposed.tau", "plant.tau"), ("disturbance.f", "plant.f")])
     scen = tmp_path / "ee.toml"
-    scen.write_text('[scenario]\nstop_time = 2.0\nstep = 1e-3\nordering = "gauss-seidel"\n'
-                    '[build.controller]\ndiscretization = "exponential-euler"\n[controllers.proposed]\n')
-    res = run_scenario(str(scen), str(tmp_path / "out"), fmu_cache_dir=str(tmp_path / "fmus"), progress=False, quiet=True)
-    tau = res.runs["proposed"].get("proposed", "tau")[:-1]  # t_0 .. t_{K-1}, as recorded
+    scen.write_text(f'[scenario]\nstop_time = 2.0\nstep = 1e-3\nordering = "gauss-seidel"\noutput_interval = 1e-3\n'
+                    f'connections = [{conns}]\n[build.controller]\ndiscretization = "exponential-euler"\n'
+                    '[instances.trajectory]\nmodel = "trajectory"\n[instances.disturbance]\nmodel = "disturbance"\n'
+                    '[instances.plant]\nmodel = "plant"\n[instances.proposed]\nmodel = "proposed"\n')
+    res = run(str(scen), None, fmu_cache_dir=str(tmp_path / "fmus"), progress=False, quiet=True, plots=False)
+    cols = [res.result.columns.index(f"proposed.tau[{i}]") for i in (1, 2)]
+    tau = np.asarray(res.result.data)[:-1, cols]  # t_0 .. t_{K-1}, as recorded
     assert tau.shape == recording.tau.shape
-    rel = np.abs(tau - recording.tau).max() / np.abs(recording.tau).max()
-    assert rel <= 1e-12, rel
-    # the default (RK4) controller FMU is a different discretization: the same check fails on it
-    scen.write_text(scen.read_text().replace("exponential-euler", "rk4"))
-    rk = run_scenario(str(scen), str(tmp_path / "out2"), fmu_cache_dir=str(tmp_path / "fmus"), progress=False, quiet=True)
-    assert np.abs(rk.runs["proposed"].get("proposed", "tau")[:-1] - recording.tau).max() / np.abs(recording.tau).max() > 1e-6
+    scale = np.abs(recording.tau).max()
+    assert np.abs(tau - recording.tau).max() <= 1e-12 * scale
+    # the RK4 state update (the FMU default) is another discrete system: the same check fails on it
+    rk = mcu.record_closed_loop("proposed", t_end=2.0, dt=1e-3, discretization="rk4")
+    assert np.abs(rk.tau - recording.tau).max() > 1e-9 * scale

@@ -11,4 +11,5 @@ void pil_close(int fd);
 uint32_t pil_stack_used(void);
 void pil_timer_start(void);
 uint32_t pil_timer_now(void);
+uint32_t pil_calibrate(uint32_t iterations);
 #endif
