@@ -1,15 +1,16 @@
-"""The paper scenario, exported as SSP (cosim/ssp.py), run in libcosim, ecos and fmpy.ssp, against
+"""The paper scenario's graph, exported as SSP (cosim/ssp.py), run in libcosim, ecos and fmpy.ssp, against
 robofmu's own master with the same ordering semantics (jacobi) and against gauss-seidel.
 
-    /work/venv/bin/python bench/importers_compare.py [--stop 2] [--steps 2e-4,1e-4,5e-5]
-                                                     [--tools libcosim,ecos,fmpy-ssp] [--out DIR]
+    .venv/bin/python bench/importers_compare.py [--stop 2] [--steps 2e-4,1e-4,5e-5]
+                                                [--tools libcosim,ecos,fmpy-ssp] [--out DIR]
 
-For each step h: a variant of scenarios/paper.toml (stop_time, step, output_interval = h, the
-controllers' inputs recorded) is exported with `export_ssp` and run by robofmu (jacobi and
-gauss-seidel) and by each tool (each in a subprocess with a time limit).  Every q and tau
-column a tool records at t_k is compared with the robofmu column holding the same quantity
-(`cosim.importers.jacobi_equivalent`): rel = max_k |tool - robofmu| / max_k |robofmu|, the max
-over joints and controllers.  "exact" pairs must agree to 1e-9; the other pairs differ by a
+For each step h: a variant of scenarios/paper.toml (`base =` it; stop_time, step, ordering =
+jacobi, output_interval = h, the q and tau of every plant and controller recorded, inputs
+included) is exported with `export_ssp` and run by robofmu (jacobi and gauss-seidel) and by each
+tool (each in a subprocess with a time limit).  Every q and tau column a tool records at t_k is
+compared with the robofmu column holding the same quantity (`cosim.importers.jacobi_equivalent`,
+from the graph's connections and the FMUs' direct feedthrough): rel = max_k |tool - robofmu| /
+max_k |robofmu|, the max over joints and controllers.  "exact" pairs must agree to 1e-9; the other pairs differ by a
 recording instant or by fmpy.ssp's start-up and must shrink like h.  A crash is a row with the
 tool's message (docs/other_tools.md has the table and the explanation).
 """
@@ -24,10 +25,10 @@ import time
 
 import numpy as np
 
-from robofmu.cosim.importers import (TOOLS, ImporterError, compare, robofmu_columns, run_importer, scenario_variant,
-                                     rel_diff, tool_available)
-from robofmu.cosim.scenario import run_scenario
-from robofmu.cosim.ssp import export_ssp
+from robofmu.cosim.importers import (TOOLS, ImporterError, compare, rel_diff, robofmu_columns, run_importer,
+                                     scenario_variant, tool_available)
+from robofmu.cosim.scenario import run
+from robofmu.cosim.ssp import export_ssp, read_ssp
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PAPER = os.path.join(ROOT, "scenarios", "paper.toml")
@@ -64,16 +65,23 @@ def main(argv=None):
     failed = []
     for h in steps:
         d = os.path.join(work, f"h{h:g}")
-        scen = scenario_variant(a.scenario, os.path.join(d, "scenario.toml"), stop_time=a.stop, step=h,
-                                ordering="jacobi", output_interval=h, record=["controller.q"], plots=[])
+        keys = dict(stop_time=a.stop, step=h, ordering="jacobi", output_interval=h)
+        scen = scenario_variant(a.scenario, os.path.join(d, "scenario.toml"), **keys)
         ssp = export_ssp(scen, os.path.join(d, "scenario.ssp"))
+        s = read_ssp(ssp)
+        # the q and tau of every component that has both (plants and controllers), inputs included
+        comps = [c for c, comp in s.components.items()
+                 if {"q", "tau"} <= {n.split("[")[0] for n in comp.connectors}]
+        scen = scenario_variant(a.scenario, os.path.join(d, "scenario.toml"), **keys,
+                                record=[f"{c}.{v}" for c in comps for v in ("q", "tau")])
         tic = time.perf_counter()
-        jac = robofmu_columns(run_scenario(scen, os.path.join(d, "robofmu_jacobi"), progress=False, quiet=True))
+        jac = robofmu_columns(run(scen, None, progress=False, quiet=True, plots=False))
         t_rf = time.perf_counter() - tic
-        gs = robofmu_columns(run_scenario(scen, os.path.join(d, "robofmu_gs"), progress=False, quiet=True,
-                                          overrides={"ordering": "gauss-seidel", "output_interval": h}))
-        qcols = [c for c in jac if c.startswith("plant_") and ".q[" in c]
-        tcols = [c for c in jac if not c.startswith("plant_") and ".tau[" in c]
+        gs = robofmu_columns(run(scen, None, progress=False, quiet=True, plots=False,
+                                 overrides={"ordering": "gauss-seidel", "output_interval": h}))
+        outs = {f"{c}.{o.variable.name}" for c in comps for o in s.components[c].md.outputs}
+        qcols = [c for c in jac if c in outs and ".q[" in c]
+        tcols = [c for c in jac if c in outs and ".tau[" in c]
         late_mask = np.arange(len(jac[qcols[0]])) * h >= a.settle - 1e-9 * h
         jg_q = max(rel_diff(jac[c], gs[c]) for c in qcols)
         jg_t = max(rel_diff(jac[c], gs[c]) for c in tcols)

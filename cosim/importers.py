@@ -1,24 +1,33 @@
-"""robofmu.cosim.importers: run an exported SSP (cosim/ssp.py) in other FMI importers.
+"""robofmu.cosim.importers: run an SSP archive (cosim/ssp.py) in other FMI importers.
 
 Three tools, each in its own subprocess with a time limit (a bad FMU can segfault them):
 
-libcosim   (PyPI `libcosimpy`)  `CosimExecution.from_ssp_file(dir)` with no step argument, so
-           the step comes from the .ssd's OSP FixedStepAlgorithm annotation; a time-series
-           observer is attached to every recorded variable before the first step.
-ecos       (PyPI `ecospy`, needs Debian `libtbb12`)  `EcosSimulation(ssp_path=dir, step_size=h)`;
-           the worker is pinned to one CPU before anything is loaded (TBB busy-spins a second
-           core otherwise); loaded from the unpacked directory (a zipped .ssp leaves a temporary
-           directory behind per load).  ecos applies no .ssd parameter set unless `init` names one
-           (and then only that one), so the .ssd's inline start values are set with `set_real`
-           before `init`.
-fmpy-ssp   `fmpy.ssp.simulate_ssp(ssp, stop_time=, step_size=, parameter_set=)`; the .ssd's
-           inline start values are passed as the parameter set (simulate_ssp does not apply the
-           .ssd's ParameterBindings itself).
+libcosim   (PyPI `libcosimpy`)  `CosimExecution.from_ssp_file(dir)`: with no step argument when the
+           .ssd carries the step as osp:Algorithm/osp:FixedStepAlgorithm (then libcosim takes it
+           from there), else with the step; libcosim applies the first parameter set of every
+           component by itself.  A time-series observer is attached to every recorded variable
+           before the first step.
+ecos       (PyPI `ecospy`, needs Debian `libtbb12`)  `EcosSimulation(ssp_path=dir, step_size=h)`
+           (ecos has no default step: its API and CLI require one); the worker is pinned to one
+           CPU before anything is loaded (TBB busy-spins a second core otherwise); loaded from the
+           unpacked directory (a zipped .ssp leaves a temporary directory behind per load).  ecos
+           collects the .ssd's parameter sets by name over all components and applies only the
+           set `init(parameter_set=NAME)` names: when every component's set has the same name
+           (robofmu's convention, ssp.PARAMETER_SET) the worker names it; otherwise it sets each
+           value with `set_real`/`set_integer`/`set_bool` before `init`.
+fmpy-ssp   `fmpy.ssp.simulate_ssp(ssp, stop_time=, step_size=, parameter_set=)`: simulate_ssp never
+           applies an .ssd's ParameterBindings, so they are passed as its parameter_set.
 
-Every function returns an `ImporterResult` on the communication grid t_k = t0 + k h, k = 0..K
-(robofmu's own grid with output_interval = step), with one column per recorded `instance.var`
-element.  A crash, a time-out, a non-zero exit or a tool error raises `ImporterError`, whose
-`output` holds what the tool printed.
+`parameters="none"` runs every tool with exactly its own defaults (libcosim's default set, ecos's
+init() without a set, fmpy with no parameter_set): what a user of the tool gets without robofmu.
+
+Step: `step=None` means the archive's step (robofmu's annotation, the OSP annotation, else the
+FMUs' DefaultExperiment stepSize when they agree; cosim.ssp.default_step), the only step the
+tools can know of.
+
+Every function returns an `ImporterResult` on the communication grid t_k = t0 + k h, k = 0..K,
+with one column per recorded `component.var` element.  A crash, a time-out, a non-zero exit or a
+tool error raises `ImporterError`, whose `output` holds what the tool printed.
 
 What each tool records at t_k (measured; docs/other_tools.md has the comparison):
 
@@ -41,7 +50,6 @@ import subprocess
 import sys
 import tempfile
 import time as _time
-import xml.etree.ElementTree as ET
 import zipfile
 from dataclasses import dataclass, field
 
@@ -51,13 +59,8 @@ from ..codegen.errors import RobofmuError
 
 TOOLS = ("libcosim", "ecos", "fmpy-ssp")
 TOOL_PACKAGES = {"libcosim": "libcosimpy", "ecos": "ecospy", "fmpy-ssp": "fmpy.ssp"}
-NS = {
-    "ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription",
-    "ssc": "http://ssp-standard.org/SSP1/SystemStructureCommon",
-    "ssv": "http://ssp-standard.org/SSP1/SystemStructureParameterValues",
-    "osp": "http://opensimulationplatform.com/SSP/OSPAnnotations",
-}
 DEFAULT_VARS = ("q", "tau")
+PARAMETER_MODES = ("ssd", "none")
 
 
 class ImporterError(RobofmuError):
@@ -72,15 +75,31 @@ class ImporterError(RobofmuError):
 
 
 @dataclass
+class Links:
+    """What compare() needs of the graph: robofmu instance names, the source of every connected
+    input and the outputs with direct feedthrough from a connected input."""
+
+    instance: dict  # SSD component name -> robofmu instance name
+    source: dict  # (comp, input) -> (comp, output) (SSD names)
+    feedthrough: set  # (comp, output) that depend directly on a connected input
+    outputs: set  # every robofmu "instance.output" column
+
+
+@dataclass
 class ImporterResult:
     tool: str
     time: np.ndarray  # (K+1,) t_k = t0 + k h
     data: np.ndarray  # (K+1, len(columns)); NaN where the tool records nothing
-    columns: list[str]  # "instance.var[i]"
+    columns: list[str]  # "component.var[i]"
     h: float
     wall_seconds: float
     output: str = ""  # what the tool printed
     notes: list[str] = field(default_factory=list)
+    links: Links | None = None
+    step_source: str = ""  # where h came from
+    parameter_set: str | None = None  # the set named to ecos
+    refs: list = field(default_factory=list)  # [(component, var)] of the columns
+    blowup: tuple | None = None  # (t, column, value): the first recorded value non-finite or beyond `bound`
 
     def get(self, instance: str, var: str) -> np.ndarray:
         """(K+1, n) array of `instance.var` (a vector name collects var[1..n])."""
@@ -102,49 +121,41 @@ def tool_available(tool: str) -> tuple[bool, str]:
 
 
 # ---------------------------------------------------------------------------------------------
-# the .ssd
+# the archive
 
 
-@dataclass
-class SsdInfo:
-    root: str  # unpacked directory holding SystemStructure.ssd
-    components: dict  # name -> {"source": str, "connectors": {name: kind}, "params": {name: value}}
-    start_time: float
-    stop_time: float
-    step: float | None
-    osp_wrapped: bool  # <osp:Algorithm><osp:FixedStepAlgorithm/></osp:Algorithm> (what libcosim parses)
+def read_ssd(ssp: str):
+    """cosim.ssp.read_ssp of an .ssp archive or unpacked directory (checked; ScenarioError if bad)."""
+    from .ssp import read_ssp
+
+    return read_ssp(ssp)
 
 
-def read_ssd(root: str) -> SsdInfo:
-    doc = ET.parse(os.path.join(root, "SystemStructure.ssd")).getroot()
-    comps = {}
-    for c in doc.iterfind(".//ssd:Component", NS):
-        conns = {k.get("name"): k.get("kind") for k in c.iterfind("ssd:Connectors/ssd:Connector", NS)}
-        params = {}
-        for p in c.iterfind(".//ssv:Parameter", NS):
-            real = p.find("ssv:Real", NS)
-            if real is not None:
-                params[p.get("name")] = float(real.get("value"))
-        comps[c.get("name")] = {"source": c.get("source"), "connectors": conns, "params": params}
-    ex = doc.find("ssd:DefaultExperiment", NS)
-    t0 = float(ex.get("startTime", "0")) if ex is not None else 0.0
-    t1 = float(ex.get("stopTime")) if ex is not None and ex.get("stopTime") else math.nan
-    algo = doc.find(".//osp:FixedStepAlgorithm", NS)
-    wrapped = doc.find(".//osp:Algorithm/osp:FixedStepAlgorithm", NS) is not None
-    step = float(algo.get("baseStepSize")) if algo is not None else None
-    return SsdInfo(root, comps, t0, t1, step, wrapped)
+def links_of(s) -> Links:
+    from .ssp import _identifier
+
+    inst = {c: _identifier(c.replace(".", "_")) for c in s.components}
+    source = {(d, dn): (a, an) for a, an, d, dn in s.connections}
+    ft, outs = set(), set()
+    for name, comp in s.components.items():
+        for o in comp.md.outputs:
+            outs.add(f"{inst[name]}.{o.variable.name}")
+            deps = o.dependencies  # None: the FMU does not say, so every input
+            names = {v.name for v in comp.md.modelVariables if v.causality == "input"} if deps is None else {d.name for d in deps}
+            if any((name, d) in source for d in names):
+                ft.add((name, o.variable.name))
+    return Links(inst, source, ft, outs)
 
 
 def _unpack(ssp: str, tmp: str) -> str:
     """An unpacked SSP directory: `ssp` itself if it is one, else extracted under `tmp`."""
     if os.path.isdir(ssp):
-        if not os.path.isfile(os.path.join(ssp, "SystemStructure.ssd")):
-            raise ImporterError("ssp", f"{ssp}: no SystemStructure.ssd in this directory")
         return os.path.abspath(ssp)
-    if not zipfile.is_zipfile(ssp):
-        raise ImporterError("ssp", f"{ssp}: neither an SSP archive nor an unpacked SSP directory")
     d = os.path.join(tmp, "ssp")
     with zipfile.ZipFile(ssp) as z:
+        for m in z.namelist():
+            if m.startswith("/") or ".." in m.split("/"):
+                raise ImporterError("ssp", f"{ssp}: archive member {m!r} leaves the archive")
         z.extractall(d)
     return d
 
@@ -158,21 +169,24 @@ def _zip_dir(root: str, out: str) -> str:
     return out
 
 
-def _columns(info: SsdInfo, variables) -> list[tuple[str, str]]:
-    """[(instance, element name)]: default q and tau elements of every component's connectors."""
+def _columns(s, variables) -> list[tuple[str, str]]:
+    """[(component, element name)]: default the q and tau elements of every component's connectors."""
     if variables is None:
-        out = []
-        for comp, c in info.components.items():
-            for name in c["connectors"]:
-                if name.split("[")[0] in DEFAULT_VARS:
-                    out.append((comp, name))
-        return out
+        return [(comp, name) for comp, c in s.components.items() for name in c.connectors
+                if name.split("[")[0] in DEFAULT_VARS]
     out = []
     for ref in variables:
-        comp, var = ref.split(".", 1)
-        if comp not in info.components:
-            raise ImporterError("ssp", f"variable {ref!r}: no component {comp!r} (components: {sorted(info.components)})")
-        out.append((comp, var))
+        comp, _, var = ref.partition(".")
+        if comp not in s.components:
+            raise ImporterError("ssp", f"variable {ref!r}: no component {comp!r} (components: {list(s.components)})")
+        vars_ = {v.name: v for v in s.components[comp].md.modelVariables}
+        if var in vars_:
+            out.append((comp, var))
+            continue
+        el = [n for n in vars_ if n.startswith(var + "[") and n.endswith("]")]
+        if not el:
+            raise ImporterError("ssp", f"variable {ref!r}: {comp} has no variable {var!r}")
+        out += [(comp, n) for n in el]
     return out
 
 
@@ -181,42 +195,68 @@ def _columns(info: SsdInfo, variables) -> list[tuple[str, str]]:
 
 
 def run_importer(tool: str, ssp: str, stop_time: float | None = None, variables=None, timeout: float = 300.0,
-                 step: float | None = None) -> ImporterResult:
+                 step: float | None = None, parameters: str = "ssd", bound: float = 1e6) -> ImporterResult:
     """Run `ssp` (an .ssp archive or its unpacked directory) in `tool` from the .ssd's start time to
-    `stop_time` (default: the .ssd's stop time) at the .ssd's step (`step` overrides it for ecos and
-    fmpy-ssp only; libcosim always takes the annotation).  `variables`: ["instance.var[i]", ...],
-    default the q and tau connectors of every component."""
+    `stop_time` (default: the .ssd's stop time, else the FMUs' DefaultExperiment stopTime) at `step`
+    (default: the archive's step, see the module doc).  `variables`: ["component.var", ...]
+    (a vector name collects its elements), default the q and tau connectors of every component.
+    parameters: "ssd" applies the .ssd's parameter values in each tool (module doc), "none" runs
+    every tool with only its own defaults.  `bound`: the result's `blowup` names the first recorded
+    value that is non-finite or beyond it (robofmu's master stops there; ecos carries on silently
+    after an FMU's fmi2Discard, so this is how a diverged ecos run shows)."""
+    from .ssp import agreed, default_step
+
     if tool not in TOOLS:
         raise ValueError(f"tool {tool!r}: one of {TOOLS}")
+    if parameters not in PARAMETER_MODES:
+        raise ValueError(f"parameters {parameters!r}: one of {PARAMETER_MODES}")
     with tempfile.TemporaryDirectory(prefix=f"robofmu-{tool}-") as tmp:
+        s = read_ssd(ssp)
         root = _unpack(ssp, tmp)
-        info = read_ssd(root)
-        h = step if step is not None else info.step
-        if h is None or not h > 0:
-            raise ImporterError(tool, f"{ssp}: no osp:FixedStepAlgorithm baseStepSize in the .ssd and no step given")
-        if tool == "libcosim" and step is not None and info.step is not None and abs(step - info.step) > 1e-15:
-            raise ImporterError(tool, f"step {step!r} differs from the .ssd's baseStepSize {info.step!r}; export the SSP with that step")
-        t0 = info.start_time
-        t1 = info.stop_time if stop_time is None else float(stop_time)
+        if step is not None:
+            h, h_src = float(step), "given"
+        else:
+            h, h_src = default_step(s)
+            if h is None:
+                raise ImporterError(tool, f"{ssp}: no communication step: {h_src}; give one")
+        t0 = s.start_time
+        t1 = s.stop_time if stop_time is None else float(stop_time)
+        if t1 is None:
+            t1, why = agreed(s.fmu_stops, "stopTime")
+            if t1 is None:
+                raise ImporterError(tool, f"{ssp}: no stop time in the .ssd and {why}; give one")
         K = int(round((t1 - t0) / h))
         if K < 1 or abs(t0 + K * h - t1) > 1e-9 * max(1.0, abs(t1)):
             raise ImporterError(tool, f"step {h!r} must divide stop - start = {t1 - t0!r}")
-        cols = _columns(info, variables)
+        cols = _columns(s, variables)
         notes = []
         spec = {"tool": tool, "h": h, "t0": t0, "K": K, "vars": cols, "out": os.path.join(tmp, "result.npz")}
+        values = {f"{c}::{k}": v for c, d in s.components.items() for k, v in d.params.items()}
+        set_names = {n for d in s.components.values() for n in d.set_names}
+        pset = None
         if tool == "libcosim":
-            if not info.osp_wrapped:
+            if s.step_osp is not None and not s.osp_wrapped:
                 raise ImporterError(tool, f"{ssp}: libcosim needs the step as osp:Algorithm/osp:FixedStepAlgorithm "
-                                          "in the .ssd (robofmu export-ssp writes it so)")
+                                          "in the .ssd (\"No such node (osp:Algorithm)\" otherwise)")
             spec["root"] = root
+            # no step argument when the .ssd's annotation is the step: libcosim takes it from there
+            spec["step_ns"] = None if (s.step_osp is not None and abs(s.step_osp - h) <= 1e-15 * h) else int(round(h * 1e9))
+            if spec["step_ns"] is not None:
+                notes.append(f"step {h:g} s passed to from_ssp_file (" + ("the .ssd has no OSP step)" if s.step_osp is None
+                                                                           else f"the .ssd's is {s.step_osp:g} s)"))
         elif tool == "ecos":
             spec["root"] = root
-            # ecos applies an .ssd parameter set only when init() names it, and then only that one:
-            # the worker sets every inline start value before init instead
-            spec["params"] = {f"{c}::{k}": v for c, d in info.components.items() for k, v in d["params"].items()}
+            spec["params"], spec["pset"] = {}, None
+            if parameters == "ssd" and values:
+                if len(set_names) == 1 and all(d.set_names for d in s.components.values() if d.params):
+                    pset = spec["pset"] = next(iter(set_names))
+                else:  # several set names: ecos could apply one of them only; set every value instead
+                    spec["params"] = {k: [v, _vtype(v)] for k, v in values.items()}
+                    names = sorted(n for n in set_names if n) or "none"
+                    notes.append(f"the .ssd's parameter sets do not share one name ({names}): values set before init")
         else:
             spec["ssp"] = os.path.abspath(ssp) if not os.path.isdir(ssp) else _zip_dir(root, os.path.join(tmp, "packed.ssp"))
-            spec["params"] = {f"{c}.{k}": v for c, d in info.components.items() for k, v in d["params"].items()}
+            spec["params"] = {k.replace("::", "."): v for k, v in values.items()} if parameters == "ssd" else {}
         log = os.path.join(tmp, "output.log")
         # the tools unpack FMUs under the temporary directory (ecos and fmpy leave them behind on a
         # crash): point it into ours, which goes away with everything in it
@@ -245,19 +285,33 @@ def run_importer(tool: str, ssp: str, stop_time: float | None = None, variables=
         time, data = z["time"], z["data"]
         if len(time) != K + 1 or not np.all(np.abs(time - (t0 + np.arange(K + 1) * h)) <= 1e-9 * max(1.0, abs(t1))):
             raise ImporterError(tool, f"recorded {len(time)} points, expected the {K + 1} points t0 + k*{h:g}", output)
-        return ImporterResult(tool, t0 + np.arange(K + 1) * h, data, [f"{c}.{v}" for c, v in cols], h, wall, output, notes)
+        columns = [f"{c}.{v}" for c, v in cols]
+        blowup = None
+        bad = ~(np.abs(data) <= bound)  # NaN, inf or beyond
+        if tool == "fmpy-ssp":
+            bad[0] = False  # t_0 is not recorded
+        if bad.any():
+            k, j = np.argwhere(bad)[0]
+            blowup = (float(t0 + k * h), columns[j], float(data[k, j]))
+            notes.append(f"{columns[j]} = {data[k, j]:.6g} at t = {t0 + k * h:.6g} s: non-finite or beyond {bound:g}")
+        return ImporterResult(tool, t0 + np.arange(K + 1) * h, data, columns, h, wall, output,
+                              notes, links_of(s), h_src, pset, cols, blowup)
 
 
-def run_libcosim(ssp, stop_time=None, variables=None, timeout=300.0):
-    return run_importer("libcosim", ssp, stop_time, variables, timeout)
+def _vtype(v) -> str:
+    return "bool" if isinstance(v, bool) else "int" if isinstance(v, int) else "real"
 
 
-def run_ecos(ssp, stop_time=None, variables=None, timeout=300.0, step=None):
-    return run_importer("ecos", ssp, stop_time, variables, timeout, step)
+def run_libcosim(ssp, stop_time=None, variables=None, timeout=300.0, step=None, parameters="ssd"):
+    return run_importer("libcosim", ssp, stop_time, variables, timeout, step, parameters)
 
 
-def run_fmpy_ssp(ssp, stop_time=None, variables=None, timeout=300.0, step=None):
-    return run_importer("fmpy-ssp", ssp, stop_time, variables, timeout, step)
+def run_ecos(ssp, stop_time=None, variables=None, timeout=300.0, step=None, parameters="ssd"):
+    return run_importer("ecos", ssp, stop_time, variables, timeout, step, parameters)
+
+
+def run_fmpy_ssp(ssp, stop_time=None, variables=None, timeout=300.0, step=None, parameters="ssd"):
+    return run_importer("fmpy-ssp", ssp, stop_time, variables, timeout, step, parameters)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -286,7 +340,10 @@ def _worker_libcosim(spec):
     log_output_level(CosimLogLevel.WARNING)
     K = spec["K"]
     try:
-        ex = CosimExecution.from_ssp_file(spec["root"])
+        if spec["step_ns"] is None:
+            ex = CosimExecution.from_ssp_file(spec["root"])
+        else:
+            ex = CosimExecution.from_ssp_file(spec["root"], step_size=spec["step_ns"])
     except AssertionError:
         _fail(f"cosim_ssp_execution_create failed: {last_error()}")
     obs = CosimObserver.create_time_series(K + 16)
@@ -329,12 +386,12 @@ def _worker_ecos(spec):
     except Exception as e:
         _fail(f"ecos_simulation_create_from_ssp failed: {e}")
     ids = [f"{c}::{v}" for c, v in spec["vars"]]
-    for name, value in spec["params"].items():
+    for name, (value, typ) in spec["params"].items():
         try:
-            sim.set_real(name, value)
+            {"real": sim.set_real, "int": sim.set_integer, "bool": sim.set_bool}[typ](name, value)
         except Exception as e:
-            _fail(f"set_real({name}, {value!r}) before init failed: {e}")
-    if not sim.init(spec["t0"]):
+            _fail(f"set_{typ}({name}, {value!r}) before init failed: {e}")
+    if not sim.init(spec["t0"], parameter_set=spec["pset"]):
         _fail(f"ecos_simulation_init failed: {EcosLib.get_last_error()}")
     data = np.empty((K + 1, len(ids)))
     time = np.empty(K + 1)
@@ -400,35 +457,77 @@ def rel_diff(a: np.ndarray, b: np.ndarray, mask=None) -> float:
     return float((d / s).max())
 
 
-def jacobi_equivalent(tool: str, instance: str, var: str) -> tuple[str, str]:
-    """(column of robofmu's `jacobi` result, how) for what `tool` records as `instance.var` at t_k.
-    robofmu's result must be recorded every step and include the controllers' inputs
-    (record = ["controller.q"]).  Instances named `plant_<label>` are plants, the others
-    controllers; var is q[i] or tau[i].  how:
+def jacobi_equivalent(tool: str, comp: str, var: str, links: Links) -> tuple[str, str]:
+    """(column of robofmu's `jacobi` result, how) for what `tool` records as `comp.var` (SSD names)
+    at t_k.  robofmu's result must be recorded every step and include the inputs (record unset
+    records every input and output).  how:
 
     "exact"    the same quantity from the same algorithm: must agree to rounding;
     "startup"  the same quantity, but fmpy.ssp starts differently (no exchange in initialization
                mode, 0.0 on every input over the first step): differs by O(h) after the start-up;
-    "instant"  read at another instant: ecos reads the controller's tau after its inputs were set
-               to q_k, tau(x_c,k, q_k), where robofmu's jacobi records tau(x_c,k, q_{k-1}).
+    "instant"  read at another instant: ecos reads a direct-feedthrough output (the controller's
+               tau) after its inputs were set to the values of t_k: tau(x_c,k, q_k), where robofmu's
+               jacobi records tau(x_c,k, q_{k-1}).
 
-    robofmu jacobi at t_k records after the reads, before the sets: plant.q = q_k, plant.tau = the
-    torque held over [t_{k-1}, t_k], ctrl.q = q_{k-1}, ctrl.tau = tau(x_c,k, q_{k-1}), the torque the
-    plant gets over [t_k, t_{k+1}].
+    robofmu jacobi at t_k records after the reads, before the sets: an output is y(x_k, u_{k-1}), an
+    input u_{k-1}, the value it was given over [t_{k-1}, t_k].  ecos and fmpy.ssp record an input
+    after the exchange at t_k: the source's output at t_k, robofmu's column of the source.
     """
-    plant = instance.startswith("plant_")
-    label = instance[len("plant_"):] if plant else instance
-    base = var.split("[")[0]
-    P, C = f"plant_{label}", label
-    same = "exact" if tool == "ecos" else "startup"
+    own = f"{links.instance[comp]}.{var}"
     if tool == "libcosim":  # reads after the step, before the exchange: robofmu's jacobi recording
-        return f"{instance}.{var}", "exact"
-    if base == "q":  # q_k, on both sides of the exchange at t_k
-        return f"{P}.{var}", same
-    if plant:  # the plant's tau input after the exchange at t_k: the torque for [t_k, t_{k+1}]
-        return f"{C}.{var}", same
-    # the controller's tau: fmpy-ssp records the value read after the step (the exchanged one)
-    return f"{C}.{var}", "instant" if tool == "ecos" else "startup"
+        return own, "exact"
+    same = "exact" if tool == "ecos" else "startup"
+    if (comp, var) in links.source:
+        sc, sv = links.source[(comp, var)]
+        return f"{links.instance[sc]}.{sv}", same
+    if tool == "ecos" and (comp, var) in links.feedthrough:
+        return own, "instant"
+    return own, same
+
+
+def compare(res: ImporterResult, ref: dict[str, np.ndarray], t_from: float | None = None) -> dict:
+    """Relative differences (rel_diff) of every recorded q and tau column of `res` against the
+    robofmu jacobi column that holds the same quantity (jacobi_equivalent).
+    Returns {"rows": [(column, ref column, how, rel)], "q_exact", "tau_exact", "q_other",
+    "tau_other", "q_physical", "tau_physical"}: the maxima over the "exact" pairs, over the others,
+    and over the pairs whose robofmu column is an output that is not read at another instant (q_k
+    and the torque the plant gets over [t_k, t_{k+1}]: the ones to compare with another ordering);
+    NaN where there are none.  `t_from`: differences only over t >= t_from (the scale is still the
+    whole run's)."""
+    rows = []
+    for j, c in enumerate(res.columns):
+        rc, how = jacobi_equivalent(res.tool, *res.refs[j], res.links)
+        if rc not in ref:
+            raise KeyError(f"robofmu result has no {rc} (record it: scenario record = [\"{rc.split('[')[0]}\", ...])")
+        b = ref[rc]
+        if len(b) != len(res.time):
+            raise ValueError(f"{rc}: robofmu has {len(b)} points, {res.tool} {len(res.time)}: record every step")
+        mask = None if t_from is None else res.time >= t_from - 1e-9 * res.h
+        rows.append((c, rc, how, rel_diff(res.data[:, j], b, mask)))
+    out = {"rows": rows}
+
+    def is_output(rc):
+        return rc in res.links.outputs
+
+    for group in ("q", "tau"):
+        sel = {"exact": lambda rc, how: how == "exact", "other": lambda rc, how: how != "exact",
+               "physical": lambda rc, how: how != "instant" and is_output(rc)}
+        for key, f in sel.items():
+            vals = [r for c, rc, how, r in rows if f(rc, how) and c.rsplit(".", 1)[-1].split("[")[0] == group]
+            out[f"{group}_{key}"] = max(vals) if vals else math.nan
+    return out
+
+
+def scenario_variant(src: str, dst: str, **scenario) -> str:
+    """Write a variant of scenario file `src` to `dst`: `[scenario] base = src` and the given keys
+    (stop_time, step, ordering, output_interval, record, reference, ...).  Returns dst."""
+    lines = ["[scenario]", f"base = {json.dumps(os.path.abspath(src))}"]
+    for k, v in scenario.items():
+        lines.append(f"{k} = {_toml_value(v)}")
+    os.makedirs(os.path.dirname(os.path.abspath(dst)), exist_ok=True)
+    with open(dst, "w") as f:
+        f.write("\n".join(lines) + "\n")
+    return dst
 
 
 def _toml_value(v) -> str:
@@ -440,87 +539,28 @@ def _toml_value(v) -> str:
         return json.dumps(v)
     if isinstance(v, list):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{ " + ", ".join(f"{json.dumps(k)} = {_toml_value(x)}" for k, x in v.items()) + " }"
     raise TypeError(f"cannot write {v!r} as TOML")
 
 
-def scenario_variant(src: str, dst: str, **scenario) -> str:
-    """Write a copy of scenario file `src` to `dst` with `[scenario]` keys replaced (stop_time, step,
-    ordering, output_interval, record, ...); FMU paths are made absolute.  Returns dst."""
-    try:
-        import tomllib
-    except ImportError:  # Python 3.10
-        import tomli as tomllib
-    with open(src, "rb") as f:
-        doc = tomllib.load(f)
-    base = os.path.dirname(os.path.abspath(src))
-    doc.setdefault("scenario", {}).update(scenario)
-    for tab in [doc.get("plant", {})] + list(doc.get("controllers", {}).values()):
-        if "fmu" in tab:
-            tab["fmu"] = os.path.join(base, tab["fmu"])
-    lines = []
-
-    def table(name, t):
-        lines.append(f"[{name}]")
-        subs = []
-        for k, v in t.items():
-            if isinstance(v, dict) and name in ("controllers",):
-                subs.append((k, v))
-            else:
-                lines.append(f"{json.dumps(k)} = {_toml_value(v)}")
-        for k, v in subs:
-            table(f"{name}.{json.dumps(k)}", v)
-
-    for name, t in doc.items():
-        table(name, t)
-    os.makedirs(os.path.dirname(os.path.abspath(dst)), exist_ok=True)
-    with open(dst, "w") as f:
-        f.write("\n".join(lines) + "\n")
-    return dst
-
-
 def robofmu_columns(run_result) -> dict[str, np.ndarray]:
-    """{"instance.var[i]": (K+1,) array} of every run of a scenario.RunResult."""
-    out = {}
-    for R in run_result.runs.values():
-        for j, c in enumerate(R.columns):
-            out[c] = R.data[:, j]
-    return out
+    """{"instance.var[i]": (K,) array} of a scenario.RunResult (or a CosimResult)."""
+    R = getattr(run_result, "result", run_result)
+    return {c: R.data[:, j] for j, c in enumerate(R.columns)}
 
 
-def compare(res: ImporterResult, ref: dict[str, np.ndarray], equivalent=None, t_from: float | None = None) -> dict:
-    """Relative differences (rel_diff) of every recorded q and tau column of `res` against the
-    robofmu column `equivalent(tool, instance, var)` names (default jacobi_equivalent).
-    Returns {"rows": [(column, ref column, how, rel)], "q_exact", "tau_exact", "q_other",
-    "tau_other", "q_physical", "tau_physical"}: the maxima over the "exact" pairs, over the others,
-    and over the pairs that hold q_k or the torque the plant gets over [t_k, t_{k+1}] (the ones to
-    compare with another ordering); NaN where there are none.  `t_from`:
-    differences only over t >= t_from (the scale is still the whole run's)."""
-    equivalent = equivalent or jacobi_equivalent
-    rows = []
-    for j, c in enumerate(res.columns):
-        inst, var = c.split(".", 1)
-        rc, how = equivalent(res.tool, inst, var)
-        if rc not in ref:
-            raise KeyError(f"robofmu result has no {rc} (record it: scenario record = [\"controller.q\"])")
-        b = ref[rc]
-        if len(b) != len(res.time):
-            raise ValueError(f"{rc}: robofmu has {len(b)} points, {res.tool} {len(res.time)}: record every step")
-        mask = None if t_from is None else res.time >= t_from - 1e-9 * res.h
-        rows.append((c, rc, how, rel_diff(res.data[:, j], b, mask)))
-    out = {"rows": rows}
+def steady_state_error(res: ImporterResult, controller: str) -> list[float] | None:
+    """max_k |z1| per joint over the paper's steady-state window of the run's own horizon (the last
+    quarter: [30, 40] s of 40 s; robots.reference.metric_windows), from the recorded
+    `controller.z1` columns; None if the run does not reach the window's end."""
+    from ..robots.reference import metric_windows
 
-    def physical(rc, how):
-        i, v = rc.split(".", 1)
-        return how != "instant" and (i.startswith("plant_") == v.startswith("q["))
-
-    for group in ("q", "tau"):
-        sel = {"exact": lambda rc, how: how == "exact", "other": lambda rc, how: how != "exact", "physical": physical}
-        for key, f in sel.items():
-            vals = [r for c, rc, how, r in rows if f(rc, how) and c.split(".", 1)[1].split("[")[0] == group]
-            out[f"{group}_{key}"] = max(vals) if vals else math.nan
-    return out
+    t = res.time
+    lo, hi = metric_windows(float(t[0]), float(t[-1]))["steady_state"]
+    z1 = res.get(controller, "z1")
+    sel = (t >= lo - 1e-12) & (t <= hi + 1e-12)
+    if not sel.any():
+        return None
+    return np.max(np.abs(z1[sel]), axis=0).tolist()
 
 
 if __name__ == "__main__":

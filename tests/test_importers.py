@@ -1,44 +1,56 @@
-"""The paper scenario as SSP in libcosim, ecos and fmpy.ssp against robofmu's jacobi master.
+"""The paper scenario's graph as SSP in libcosim, ecos and fmpy.ssp against robofmu's jacobi master.
 
 Short horizon (0.1 s at h = 2e-4, and 1e-4 for the O(h) checks). Every importer runs in a
 subprocess with a time limit (cosim/importers.py); an importer is skipped only when its package
-cannot be imported.
+cannot be imported.  The last test runs each tool over the paper's 40 s with nothing but what the
+FMUs declare (their DefaultExperiment step) and holds its steady-state error against the monolithic
+reference's.
 """
 import os
+import shutil
+import zipfile
 
 import numpy as np
 import pytest
 
-from robofmu.cosim.importers import (ImporterError, compare, read_ssd, robofmu_columns, run_importer, scenario_variant,
-                                     tool_available)
-from robofmu.cosim.scenario import run_scenario
-from robofmu.cosim.ssp import export_ssp
+from robofmu.cosim.importers import (TOOLS, ImporterError, compare, robofmu_columns, run_importer, scenario_variant,
+                                     steady_state_error, tool_available)
+from robofmu.cosim.scenario import run
+from robofmu.cosim.ssp import PARAMETER_SET, export_ssp, read_ssp
 
 SCEN = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scenarios")
+PAPER = os.path.join(SCEN, "paper.toml")
 STOP = 0.1
 TOL = 1e-9
+LOOPS = ("proposed", "comparison")
+RECORD = [f"{i}.{v}" for c in LOOPS for i in (f"plant_{c}", c) for v in ("q", "tau")]
 
 
 @pytest.fixture(scope="module")
 def fmucache(tmp_path_factory):
-    return str(tmp_path_factory.mktemp("importers_fmucache"))
+    # one FMU cache for tests/test_ssp.py and tests/test_importers.py: the paper FMUs are built once a session
+    d = tmp_path_factory.getbasetemp() / "ssp_fmucache"
+    d.mkdir(exist_ok=True)
+    return str(d)
+
+
+def jacobi_run(scen, cache):
+    return robofmu_columns(run(scen, None, cache, progress=False, quiet=True, plots=False))
 
 
 @pytest.fixture(scope="module")
 def cases(tmp_path_factory, fmucache):
     """{h: (ssp path, robofmu jacobi columns)}, built lazily."""
     root = tmp_path_factory.mktemp("importers")
-    cache = fmucache
     done = {}
 
     def get(h):
         if h not in done:
             d = root / f"h{h:g}"
-            scen = scenario_variant(os.path.join(SCEN, "paper.toml"), str(d / "s.toml"), stop_time=STOP, step=h,
-                                    ordering="jacobi", output_interval=h, record=["controller.q"], plots=[])
-            ssp = export_ssp(scen, str(d / "s.ssp"), fmu_cache_dir=cache)
-            jac = robofmu_columns(run_scenario(scen, str(d / "jac"), fmu_cache_dir=cache, progress=False, quiet=True))
-            done[h] = (ssp, jac)
+            scen = scenario_variant(PAPER, str(d / "s.toml"), stop_time=STOP, step=h, ordering="jacobi",
+                                    output_interval=h, record=RECORD)
+            ssp = export_ssp(scen, str(d / "s.ssp"), fmu_cache_dir=fmucache)
+            done[h] = (ssp, jacobi_run(scen, fmucache))
         return done[h]
 
     return get
@@ -56,10 +68,11 @@ def test_jacobi_importers_match_robofmu_jacobi(tool, cases):
     ssp, jac = cases(2e-4)
     res = run_importer(tool, ssp, timeout=120)
     assert len(res.time) == round(STOP / 2e-4) + 1
-    assert set(res.columns) == {f"{i}.{v}[{j}]" for i in ("plant_proposed", "proposed", "plant_comparison", "comparison")
-                                for v in ("q", "tau") for j in (1, 2)}
+    assert set(res.columns) == {f"{i}.{v}[{j}]" for c in LOOPS for i in (f"plant_{c}", c) for v in ("q", "tau")
+                                for j in (1, 2)}
     c = compare(res, jac)
     exact = [r for r in c["rows"] if r[2] == "exact"]
+    # ecos re-reads each controller's tau (direct feedthrough from q) after the exchange: 4 columns
     assert len(exact) == (16 if tool == "libcosim" else 12)
     # libcosim's times are integer nanoseconds (t_k and h are a few ulps off robofmu's t0 + k h): 1e-12
     tol = 1e-12 if tool == "libcosim" else TOL
@@ -99,9 +112,6 @@ def test_fmpy_ssp_differs_only_by_its_start_and_converges(cases):
 
 def test_a_crash_is_an_error_with_the_tools_output(cases, tmp_path):
     """A broken FMU binary: the importer fails in its subprocess; the error carries its output."""
-    import shutil
-    import zipfile
-
     ssp, _ = cases(2e-4)
     d = tmp_path / "broken"
     with zipfile.ZipFile(ssp) as z:
@@ -115,8 +125,8 @@ def test_a_crash_is_an_error_with_the_tools_output(cases, tmp_path):
     fmu.unlink()
     shutil.make_archive(str(fmu)[:-4], "zip", tmp)
     os.rename(str(fmu)[:-4] + ".zip", fmu)
-    assert read_ssd(str(d)).step == 2e-4
-    tools = [t for t in ("libcosim", "ecos", "fmpy-ssp") if tool_available(t)[0]]
+    assert read_ssp(str(d)).step_osp == 2e-4
+    tools = [t for t in TOOLS if tool_available(t)[0]]
     if not tools:
         pytest.skip("no importer can be imported")
     for tool in tools:
@@ -134,19 +144,27 @@ def test_timeout_is_an_error(cases):
         run_importer(tools[0], ssp, timeout=0.05)
 
 
-@pytest.mark.parametrize("tool", ["libcosim", "ecos", "fmpy-ssp"])
-def test_start_values_reach_every_importer(tool, tmp_path, fmucache):
-    """The .ssd's inline start values (plant q0, controller K2) are applied: libcosim by itself, ecos
-    and fmpy.ssp through importers.py (set_real before init / parameter_set)."""
+@pytest.fixture(scope="module")
+def start_case(tmp_path_factory, fmucache):
+    d = tmp_path_factory.mktemp("start_values")
+    scen = d / "s.toml"
+    scen.write_text(f'[scenario]\nbase = "{PAPER}"\nstop_time = 0.01\nstep = 2e-4\nordering = "jacobi"\n'
+                    f'output_interval = 2e-4\nrecord = {RECORD!r}\n'.replace("'", '"')
+                    + '[instances.plant_proposed]\nstart = { q0 = [0.3, -0.1] }\n'
+                    '[instances.proposed]\nstart = { K2 = [20.0, 25.0] }\n')
+    ssp = export_ssp(str(scen), str(d / "s.ssp"), fmu_cache_dir=fmucache)
+    return ssp, jacobi_run(str(scen), fmucache)
+
+
+@pytest.mark.parametrize("tool", TOOLS)
+def test_start_values_reach_every_importer(tool, start_case):
+    """The .ssd's start values (plant q0, controller K2), one parameter set named PARAMETER_SET on every
+    component: libcosim applies it by itself, ecos when init names it (one name for all components),
+    fmpy.ssp when it is passed as parameter_set.  Each then reproduces robofmu's run."""
     need(tool)
-    scen = tmp_path / "s.toml"
-    scen.write_text('[scenario]\nstop_time = 0.01\nstep = 2e-4\nordering = "jacobi"\noutput_interval = 2e-4\n'
-                    'record = ["controller.q"]\nplots = []\n[plant.start]\nq0 = [0.3, -0.1]\n'
-                    '[controllers.proposed]\nstart = { K2 = [20.0, 25.0] }\n')
-    cache = fmucache
-    ssp = export_ssp(str(scen), str(tmp_path / "s.ssp"), fmu_cache_dir=cache)
-    jac = robofmu_columns(run_scenario(str(scen), str(tmp_path / "jac"), fmu_cache_dir=cache, progress=False, quiet=True))
+    ssp, jac = start_case
     res = run_importer(tool, ssp, timeout=60)
+    assert res.parameter_set == (PARAMETER_SET if tool == "ecos" else None)
     q = res.get("plant_proposed", "q")
     assert np.allclose(q[1], [0.3, -0.1], atol=1e-3), q[:2]
     c = compare(res, jac)
@@ -154,3 +172,51 @@ def test_start_values_reach_every_importer(tool, tmp_path, fmucache):
         assert c["q_other"] < 0.05
     else:
         assert c["q_exact"] <= TOL and c["tau_exact"] <= TOL, c["rows"]
+
+
+@pytest.mark.parametrize("tool", TOOLS)
+def test_which_tool_applies_the_parameter_set_with_only_its_own_defaults(tool, start_case):
+    """With nothing but its defaults (parameters="none"): libcosim applies the set (the first set of
+    each component), ecos applies none (init() without a set name), fmpy.ssp applies none (simulate_ssp
+    ignores ParameterBindings).  The plant then starts at its own q0 = (0.1, 0.2)."""
+    need(tool)
+    ssp, _ = start_case
+    res = run_importer(tool, ssp, timeout=60, parameters="none")
+    q1 = res.get("plant_proposed", "q")[1]
+    expected = [0.3, -0.1] if tool == "libcosim" else [0.1, 0.2]
+    assert np.allclose(q1, expected, atol=1e-3), (tool, q1)
+
+
+@pytest.fixture(scope="module")
+def default_case(tmp_path_factory, fmucache):
+    """The paper scenario (40 s) exported with the FMUs' DefaultExperiment step, and robofmu's jacobi
+    run at that step."""
+    d = tmp_path_factory.mktemp("defaults")
+    ssp = export_ssp(PAPER, str(d / "paper_default.ssp"), fmu_cache_dir=fmucache, step="fmu")
+    s = read_ssp(ssp)
+    return ssp, s
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("tool", TOOLS)
+def test_each_tool_runs_the_paper_scenario_with_the_fmus_default_step(tool, default_case, paper_runs):
+    """The issue's goal: 40 s with only the FMUs' declared DefaultExperiment (stepSize), no Discard, and
+    the steady-state error max|z1| over [30, 40] s within 2x of the monolithic reference's."""
+    from robofmu.robots.reference import summary_metrics
+
+    need(tool)
+    ssp, s = default_case
+    h = s.step_osp
+    assert h == next(iter(set(s.fmu_steps.values())))  # the archive's step is what the FMUs declare
+    try:
+        res = run_importer(tool, ssp, variables=[f"{c}.z1" for c in LOOPS], timeout=600)
+    except ImporterError as e:
+        pytest.fail(f"{tool} at the FMUs' default step h = {h:g} s did not complete the 40 s: {e.message}\n"
+                    + "\n".join(e.output.strip().splitlines()[-5:]))
+    # ecos carries on after an fmi2Discard without a word: a diverged run shows only in its values
+    assert res.blowup is None, f"{tool} at h = {h:g} s diverged: {res.notes}"
+    for c in LOOPS:
+        ref = summary_metrics(paper_runs[c][2])["max_abs_z1_ss"]
+        got = steady_state_error(res, c)
+        ratio = max(g / r for g, r in zip(got, ref))
+        assert ratio <= 2.0, f"{tool} {c} at h = {h:g} s: max|z1| over [30, 40] s = {got}, reference {ref} ({ratio:.3g}x)"
