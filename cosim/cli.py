@@ -103,10 +103,15 @@ def _cmd_reference(args) -> int:
         _Out.info(f"{kind:12s} {traj.method:32s} {wall:7.1f} s  max|z1| {_win(summ['windows']['steady_state'])} = "
                   f"{_fmt(summ['max_abs_z1_ss'])}  peak|tau| {_win(summ['windows']['peak'])} = {_fmt(summ['peak_abs_tau'])}")
         if not traj.complete:
-            print(f"robofmu reference: {kind}: {traj.message}", file=sys.stderr)
-    if not args.no_plots:
+            print(f"robofmu reference: {kind}: {traj.message} (partial results written, marked incomplete)",
+                  file=sys.stderr)
+        if traj.message.startswith("interrupted"):
+            break
+    if not args.no_plots and runs:
         paths = paper_figures(runs, args.out)
         _Out.info(f"figures: {len(paths)} PNG in {args.out}")
+    if any(s["message"].startswith("interrupted") for s in summaries.values()):
+        return EXIT_INTERRUPTED
     return EXIT_OK if all(s["complete"] for s in summaries.values()) else EXIT_INCOMPLETE
 
 
@@ -156,7 +161,12 @@ def _cmd_export(args) -> int:
 def _cmd_run(args) -> int:
     from .scenario import parse_scenario, run
 
-    sc = parse_scenario(args.scenario)
+    if args.scenario.lower().endswith(".ssp"):
+        from .ssp import import_ssp
+
+        sc = import_ssp(args.scenario, step=args.step, stop_time=args.stop_time)
+    else:
+        sc = parse_scenario(args.scenario)
     sets = _parse_sets(args.set)
     from .scenario import ScenarioError
 
@@ -179,7 +189,7 @@ def _cmd_run(args) -> int:
 def _cmd_export_ssp(args) -> int:
     from .ssp import export_ssp
 
-    path = export_ssp(args.scenario, args.out, quiet=_Out.level < 1)
+    path = export_ssp(args.scenario, args.out, quiet=_Out.level < 1, step=args.step)
     _Out.info(f"wrote {path}")
     return EXIT_OK
 
@@ -200,7 +210,7 @@ def _cmd_mcu(args) -> int:
     from ..robots.mcu import cli_mcu
 
     return cli_mcu(args.controller, args.real, args.target, args.out, config=args.config, dt=args.dt,
-                   discretization=args.discretization)
+                   discretization=args.discretization, f_cpu=args.f_cpu, measure=False if args.no_measure else None)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -209,6 +219,15 @@ def _cmd_mcu(args) -> int:
 
 EPILOG = ("exit codes: 0 ok, 1 run incomplete (partial results written and marked) or verification failed, "
           "2 bad input, 3 internal error, 130 interrupted.  Documentation: docs/ (README lists every page).")
+
+
+def _common() -> argparse.ArgumentParser:
+    """-q/-v accepted after the subcommand too (robofmu run X -q); SUPPRESS keeps the global ones."""
+    p = argparse.ArgumentParser(add_help=False)
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS, help="print errors only")
+    g.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS, help="print more detail")
+    return p
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -222,7 +241,7 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("-v", "--verbose", action="store_true", help="print more detail")
     sub = ap.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
 
-    r = sub.add_parser("reference", formatter_class=fmt, epilog=EPILOG,
+    r = sub.add_parser("reference", formatter_class=fmt, epilog=EPILOG, parents=[_common()],
                        help="monolithic closed-loop reference (CVODES or RK4) of the paper's loop, with its figures",
                        description="The paper's loop (trajectory -> controller <-> plant <- disturbance) as one ODE, "
                                    "integrated by CVODES (or fixed-step RK4): results.csv, summary.json, Figures 3-10. "
@@ -239,7 +258,7 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--no-plots", action="store_true", help="skip the figures")
     r.set_defaults(func=_cmd_reference)
 
-    b = sub.add_parser("build", formatter_class=fmt, epilog=EPILOG,
+    b = sub.add_parser("build", formatter_class=fmt, epilog=EPILOG, parents=[_common()],
                        help="build the paper's FMUs (plant, controllers, trajectory, disturbance)",
                        description="Build plant.fmu, controller_proposed.fmu, controller_comparison.fmu, trajectory.fmu "
                                    "and disturbance.fmu from a build configuration, plus build.json. "
@@ -251,14 +270,14 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--fmi", type=int, choices=(2, 3), default=2, help="FMI version")
     b.set_defaults(func=_cmd_build)
 
-    v = sub.add_parser("verify", formatter_class=fmt, epilog=EPILOG,
+    v = sub.add_parser("verify", formatter_class=fmt, epilog=EPILOG, parents=[_common()],
                        help="compare every FMU in DIR with the symbolic model; exit 1 on any mismatch",
                        description="Verify every .fmu in DIR (built by robofmu build) against the CasADi Functions it "
                                    "was generated from, including its own default values. Example: robofmu verify out/fmus")
     v.add_argument("dir", help="folder with build.json and the FMUs")
     v.set_defaults(func=_cmd_verify)
 
-    e = sub.add_parser("export", formatter_class=fmt, epilog=EPILOG,
+    e = sub.add_parser("export", formatter_class=fmt, epilog=EPILOG, parents=[_common()],
                        help="build the FMU of a model file (MODEL.py[:NAME]) and verify it",
                        description="Export a Modelica-style model declaration (robofmu.codegen.model.Model) as an FMU: "
                                    "DIR/NAME.fmu, verified against the declaration. "
@@ -269,7 +288,7 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--step", type=float, default=None, help="DefaultExperiment step size [s] (default: 1e-3)")
     e.set_defaults(func=_cmd_export)
 
-    ru = sub.add_parser("run", formatter_class=fmt, epilog=EPILOG,
+    ru = sub.add_parser("run", formatter_class=fmt, epilog=EPILOG, parents=[_common()],
                         help="co-simulate a scenario (TOML or SSP): results, summary and figures",
                         description="Co-simulate an FMU graph: scenarios/*.toml or an SSP 1.0 archive. Writes "
                                     "results.parquet (and results.csv with --csv), summary.json and figures. "
@@ -286,16 +305,19 @@ def _parser() -> argparse.ArgumentParser:
     ru.add_argument("--no-progress", action="store_true", help="no progress bar")
     ru.set_defaults(func=_cmd_run)
 
-    x = sub.add_parser("export-ssp", formatter_class=fmt, epilog=EPILOG,
+    x = sub.add_parser("export-ssp", formatter_class=fmt, epilog=EPILOG, parents=[_common()],
                        help="write a scenario as an SSP 1.0 archive for other FMI tools",
                        description="The scenario's FMUs, connections, start values and experiment as an SSP 1.0 archive "
                                    "(SystemStructure.ssd validated against the schema). "
                                    "Example: robofmu export-ssp scenarios/paper.toml --out out/paper.ssp")
     x.add_argument("scenario", help="scenario file (.toml)")
     x.add_argument("--out", required=True, help="FILE.ssp")
+    x.add_argument("--step", choices=("scenario", "fmu", "none"), default="scenario",
+                   help="the communication step written into the SSP: the scenario's, the FMUs' DefaultExperiment "
+                        "step, or none (each tool's own default)")
     x.set_defaults(func=_cmd_export_ssp)
 
-    sw = sub.add_parser("sweep", formatter_class=fmt, epilog=EPILOG,
+    sw = sub.add_parser("sweep", formatter_class=fmt, epilog=EPILOG, parents=[_common()],
                         help="many co-simulations of a scenario in parallel on Dask (local, or --scheduler)",
                         description="Grid, list and Monte Carlo sweeps of a scenario (scenarios/sweeps/*.toml): "
                                     "DIR/sweep.csv and plots; a rerun resumes. "
@@ -306,7 +328,7 @@ def _parser() -> argparse.ArgumentParser:
     sw.add_argument("--scheduler", help="tcp://HOST:PORT of a running Dask scheduler")
     sw.set_defaults(func=_cmd_sweep)
 
-    mc = sub.add_parser("mcu", formatter_class=fmt, epilog=EPILOG,
+    mc = sub.add_parser("mcu", formatter_class=fmt, epilog=EPILOG, parents=[_common()],
                         help="standalone microcontroller C library of a controller, cross-compiled and checked",
                         description="Static-memory C library of the proposed or comparison controller for Cortex-M "
                                     "(float or double), checked with arm-none-eabi-gcc. "
@@ -319,6 +341,8 @@ def _parser() -> argparse.ArgumentParser:
     mc.add_argument("--dt", type=float, default=1e-3, help="sample period [s]")
     mc.add_argument("--discretization", choices=("exponential-euler", "rk4"),
                     help="controller state update (default: the config's, else exponential-euler)")
+    mc.add_argument("--f-cpu", type=float, default=168e6, help="core clock [Hz] for the real-time budget")
+    mc.add_argument("--no-measure", action="store_true", help="skip measuring instructions per step in QEMU")
     mc.set_defaults(func=_cmd_mcu)
     return ap
 

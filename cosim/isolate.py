@@ -39,12 +39,13 @@ def _child(master: Master, sink: _Sink, conn, progress: bool):
     import faulthandler
 
     faulthandler.disable()  # a crash in an FMU is reported by the parent, without a C-level dump
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # the parent's handler is inherited by fork
     try:
         res = master.run(progress=progress, desc=os.path.basename(master.where), sink=sink)
         conn.send(("ok", res.complete, res.message, res.steps, res.wall_seconds, res.interrupted,
-                   {k: v.tolist() for k, v in res.final.items()}))
+                   {k: v.tolist() for k, v in res.final.items()}, res.setup_failed))
     except BaseException as e:  # a bug of ours: report it rather than die silently
-        conn.send(("error", False, f"{type(e).__name__}: {e}", 0, 0.0, False, {}))
+        conn.send(("error", False, f"{type(e).__name__}: {e}", 0, 0.0, False, {}, None))
     finally:
         conn.close()
         sys.stdout.flush()
@@ -89,10 +90,10 @@ def run_isolated(master: Master, progress: bool = False) -> CosimResult:
     rows = int(sink.rows[0])
     times, data = sink.times[:rows].copy(), sink.data[:rows].copy()
     if msg is not None and msg[0] == "ok":
-        _, complete, message, steps, wall, child_int, final = msg
+        _, complete, message, steps, wall, child_int, final, setup_failed = msg
         res = CosimResult(times, data, list(master.columns), complete, message, steps, wall, master.h,
                           master.ordering, dict(master.units), child_int or interrupted,
-                          {k: np.asarray(v) for k, v in final.items()})
+                          {k: np.asarray(v) for k, v in final.items()}, setup_failed)
         if interrupted and complete:
             res.interrupted = True
         return res

@@ -82,6 +82,7 @@ class CosimResult:
     units: dict = field(default_factory=dict)  # column -> unit string ("" if none)
     interrupted: bool = False
     final: dict = field(default_factory=dict)  # "instance.variable" -> its value(s) when the run ended
+    setup_failed: str | None = None  # the instance whose instantiation/initialization failed (nothing ran)
 
     def get(self, instance: str, var: str) -> np.ndarray:
         """(K, n) array of `instance.var` (a vector name collects var[1..n]; a scalar gives (K, 1))."""
@@ -567,7 +568,9 @@ class Master:
             raise _Stop(f"{inst.label}: {fname} crashed at t = {t:.10g} s: {e}") from None
 
     def _instantiate(self):
+        self._setup = None
         for inst in self.inst.values():
+            self._setup = inst.name
             inst.instantiate(self.t0, self.t_stop, self._call)
             for side in inst.start_groups:
                 side.bind(getter=False)
@@ -584,7 +587,9 @@ class Master:
             for L in self.gs_links:
                 self._xfer(L, self.t0, check=False)
         for inst in self.inst.values():
+            self._setup = inst.name
             inst.exit_init(self.t0, self._call)
+        self._setup = None
 
     def _xfer(self, L: _Link, t: float, check: bool = True):
         self._call(L.src.inst, L.src.get_name, t, L.src.get)
@@ -619,6 +624,8 @@ class Master:
         row = 0
         k = 0
         message, complete, interrupted = "", True, False
+        self._setup = None
+        setup_failed = None
         bar = _Progress(K, desc or self.where, progress and K >= 20000)
         tic = _time.perf_counter()
         try:
@@ -638,6 +645,7 @@ class Master:
         except _Stop as e:
             complete, message = False, e.message
             k, row = getattr(self, "_k", k), int(rows[0])
+            setup_failed = self._setup
         except KeyboardInterrupt:
             complete, interrupted, message = False, True, "interrupted (Ctrl-C)"
             row = int(rows[0])
@@ -660,7 +668,7 @@ class Master:
         elif interrupted:
             message = f"interrupted (Ctrl-C) at t = {t0 + k * h:.10g} s after {k} of {K} steps"
         return CosimResult(times[:row].copy(), data[:row].copy(), list(self.columns), complete, message, k, wall, h,
-                           self.ordering, dict(self.units), interrupted, final)
+                           self.ordering, dict(self.units), interrupted, final, setup_failed)
 
     def _read_final(self) -> dict:
         out = {}

@@ -78,6 +78,13 @@ def start_run(out_dir: str, sc) -> None:
                  lambda fh: json.dump({"status": "running", "scenario": os.path.abspath(sc.path)}, fh, indent=2))
 
 
+def mark_failed(out_dir: str, sc, message: str) -> None:
+    """summary.json of a run that could not start (no table is written)."""
+    atomic_write(os.path.join(out_dir, "summary.json"),
+                 lambda fh: json.dump({"status": "failed", "complete": False, "message": message,
+                                       "scenario": os.path.abspath(sc.path)}, fh, indent=2))
+
+
 def status_of(res: CosimResult) -> str:
     return "complete" if res.complete else ("interrupted" if res.interrupted else "incomplete")
 

@@ -643,6 +643,12 @@ def run(path_or_scenario, out_dir: str | None = None, fmu_cache_dir: str | None 
 
     res = simulate(sc, fmus, progress=progress, quiet=quiet, isolate=isolate, compiled=compiled,
                    final=final_variables(sc, mds))
+    if res.setup_failed and not res.interrupted:  # an FMU that cannot even be instantiated is bad input
+        inst = sc.instances[res.setup_failed]
+        if out_dir is not None:
+            R.mark_failed(out_dir, sc, res.message)
+        raise ScenarioError(sc.path, f"instances.{inst.name}", inst.fmu or inst.model,
+                            f"cannot be instantiated or initialized: {res.message}")
     summary = R.summary(sc, fmus, res)
     loops = {}
     from .report import apply_reports

@@ -59,7 +59,12 @@ def run(scenario: str, out: str | None = None, *, stop_time: float | None = None
     from .cosim.scenario import ScenarioError, parse_scenario
     from .cosim.scenario import run as _run
 
-    sc = parse_scenario(scenario)
+    if str(scenario).lower().endswith(".ssp"):
+        from .cosim.ssp import import_ssp
+
+        sc = import_ssp(str(scenario), step=step, stop_time=stop_time)
+    else:
+        sc = parse_scenario(scenario)
     for inst, vals in (set or {}).items():
         if inst not in sc.instances:
             raise ScenarioError(str(scenario), f"set.{inst}", vals, f"no instance {inst!r} (instances: {list(sc.instances)})")

@@ -115,6 +115,8 @@ def output_grid(t_end: float, dt_out: float) -> np.ndarray:
         raise ModelError("t_end", t_end, "must be a finite time > 0")
     if not (dt_out > 0 and math.isfinite(dt_out)):
         raise ModelError("dt_out", dt_out, "must be > 0")
+    if not t_end / dt_out <= 1e8:
+        raise ModelError("dt_out", dt_out, f"gives {t_end / dt_out:.3g} output points over {t_end:g} s; the limit is 1e8")
     k = int(round(t_end / dt_out))
     if abs(k * dt_out - t_end) > 1e-9 * max(1.0, t_end):
         raise ModelError("dt_out", dt_out, f"must divide t_end = {t_end}")
@@ -122,8 +124,12 @@ def output_grid(t_end: float, dt_out: float) -> np.ndarray:
 
 
 def simulate_cvodes(cl: ClosedLoop, t_end: float = 40.0, dt_out: float = 1e-3, rtol: float = 1e-10,
-                    atol: float = 1e-12, max_steps: int = 10**8) -> Trajectory:
-    """CVODES (BDF + Newton with dense LU) on the expanded (SX) right-hand side."""
+                    atol: float = 1e-12, max_steps: int = 10**8, chunk: float = 10.0) -> Trajectory:
+    """CVODES (BDF + Newton with dense LU) on the expanded (SX) right-hand side.
+
+    The horizon is integrated in pieces of `chunk` seconds (CVODES restarts at each boundary, which
+    moves the result by ~1e-10 relative), so that Ctrl-C or a solver failure keeps what was computed:
+    the Trajectory is then marked incomplete."""
     grid = output_grid(t_end, dt_out)
     nX = cl.plant.nx + cl.controller.nx
     t = ca.SX.sym("t")
@@ -131,13 +137,29 @@ def simulate_cvodes(cl: ClosedLoop, t_end: float = 40.0, dt_out: float = 1e-3, r
     P = ca.SX.sym("P", cl.P.size)
     rhs = cl.rhs.expand()(t, X, P)
     opts = {"reltol": rtol, "abstol": atol, "max_num_steps": max_steps, "linear_solver": "lapacklu"}
-    integ = ca.integrator("reference", "cvodes", {"x": X, "t": t, "p": P, "ode": rhs}, 0.0, grid[1:], opts)
+    per = max(1, int(round(chunk / dt_out)))
     x0 = cl.x0()
-    res = integ(x0=x0, p=cl.P)
-    Xs = np.vstack([x0, np.asarray(res["xf"]).T])
-    st = integ.stats()
-    return Trajectory(grid, Xs, f"cvodes(rtol={rtol:g}, atol={atol:g})",
-                      {k: st[k] for k in ("nsteps", "nfevals", "netfails", "nniters") if k in st})
+    rows, stats, done, message, complete = [x0[None, :]], {}, 0, "", True
+    x = x0
+    try:
+        while done < grid.size - 1:
+            stop = min(grid.size - 1, done + per)
+            integ = ca.integrator("reference", "cvodes", {"x": X, "t": t, "p": P, "ode": rhs}, float(grid[done]),
+                                  grid[done + 1: stop + 1], opts)
+            res = integ(x0=x, p=cl.P)
+            xs = np.asarray(res["xf"]).T
+            rows.append(xs)
+            x = xs[-1]
+            for k, v in integ.stats().items():
+                if k in ("nsteps", "nfevals", "netfails", "nniters"):
+                    stats[k] = stats.get(k, 0) + v
+            done = stop
+    except KeyboardInterrupt:
+        complete, message = False, f"interrupted (Ctrl-C) at t = {grid[done]:g} s"
+    except RuntimeError as e:  # the solver gave up (too many steps, convergence failures)
+        complete, message = False, f"CVODES failed after t = {grid[done]:g} s: {str(e).splitlines()[-1][:200]}"
+    Xs = np.vstack(rows)
+    return Trajectory(grid[: Xs.shape[0]], Xs, f"cvodes(rtol={rtol:g}, atol={atol:g})", stats, complete, message)
 
 
 def rk4_closed_loop(cl: ClosedLoop, h: float, steps_per_call: int, jit: bool = True) -> ca.Function:
@@ -155,6 +177,10 @@ def simulate_rk4(cl: ClosedLoop, h: float, t_end: float = 40.0, dt_out: float = 
                  bound: float = 1e8) -> Trajectory:
     """Fixed-step classic RK4 with step h (dt_out must be a multiple of h).  Stops at divergence."""
     grid = output_grid(t_end, dt_out)
+    if not (isinstance(h, (int, float)) and math.isfinite(h) and h > 0):
+        raise ModelError("h", h, "the RK4 step must be a finite number of seconds > 0")
+    if not t_end / h <= 1e9:
+        raise ModelError("h", h, f"gives {t_end / h:.3g} RK4 steps over {t_end:g} s; the limit is 1e9")
     m = int(round(dt_out / h))
     if m < 1 or abs(m * h - dt_out) > 1e-9 * dt_out:
         raise ModelError("h", h, f"RK4 step must divide the output step {dt_out}")
@@ -310,11 +336,17 @@ def write_results(out_dir: str, sig: dict, summary: dict) -> None:
             cols += [f"{key}[{j + 1}]" for j in range(a.shape[1])]
             data.append(a)
     table = np.hstack(data)
-    _atomic_write(os.path.join(out_dir, "results.csv"), lambda fh: _write_csv(fh, cols, table))
+    complete = summary.get("complete", True)
+    msg = summary.get("message", "")
+    status = "complete" if complete else ("interrupted" if str(msg).startswith("interrupted") else "incomplete")
+    summary = {"status": status, **summary}
+    _atomic_write(os.path.join(out_dir, "results.csv"),
+                  lambda fh: _write_csv(fh, cols, table, status + ("" if complete else f": {msg}")))
     _atomic_write(os.path.join(out_dir, "summary.json"), lambda fh: json.dump(summary, fh, indent=2))
 
 
-def _write_csv(fh, cols, table):
+def _write_csv(fh, cols, table, status="complete"):
+    fh.write(f"# status: {status}\n")
     w = csv.writer(fh)
     w.writerow(cols)
     for row in table:
@@ -337,7 +369,7 @@ def _atomic_write(path, writer):
 def read_results(path: str) -> dict[str, np.ndarray]:
     """results.csv -> {"time": (K,), "q": (K, n), ...} (vectors regrouped by name)."""
     with open(path, newline="") as fh:
-        rows = list(csv.reader(fh))
+        rows = [r for r in csv.reader(fh) if r and not r[0].startswith("#")]
     head, arr = rows[0], np.array(rows[1:], dtype=float)
     out: dict[str, list] = {}
     for j, name in enumerate(head):

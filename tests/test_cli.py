@@ -1,0 +1,186 @@
+"""The command line under misuse: Ctrl-C keeps what finished, bad FMU files and a corrupt cache entry, exit
+codes, the output folder checked before simulating, no traceback for a user mistake."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import zipfile
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PAPER = os.path.join(ROOT, "scenarios", "paper.toml")
+PID = os.path.join(ROOT, "examples", "dc_motor_pid.toml")
+
+
+def cli(*args, env=None, timeout=600, **kw):
+    e = {**os.environ, **(env or {})}
+    return subprocess.run([sys.executable, "-m", "robofmu.cosim.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, env=e, **kw)
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    """A cache with the paper's and the PID example's FMUs."""
+    d = str(tmp_path_factory.mktemp("cache"))
+    from robofmu.cosim.scenario import parse_scenario, resolve_fmus
+
+    resolve_fmus(parse_scenario(PAPER), d)
+    resolve_fmus(parse_scenario(PID), d)
+    return d
+
+
+def test_ctrl_c_during_run_keeps_partial_results_marked(tmp_path, cache):
+    out = tmp_path / "out"
+    p = subprocess.Popen([sys.executable, "-m", "robofmu.cosim.cli", "run", PAPER, "--out", str(out), "--no-plots"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                         env={**os.environ, "ROBOFMU_CACHE": cache})
+    deadline = time.time() + 120
+    while time.time() < deadline:  # wait until the simulation runs (summary says so), then a bit more
+        try:
+            if json.loads((out / "summary.json").read_text()).get("status") == "running":
+                break
+        except (OSError, ValueError):
+            pass
+        time.sleep(0.05)
+    time.sleep(1.5)
+    os.killpg(p.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole foreground group
+    stdout, stderr = p.communicate(timeout=120)
+    assert p.returncode == 130, (p.returncode, stderr[-2000:])
+    assert "Traceback" not in stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["status"] == "interrupted" and "interrupted" in s["message"] and 0 < s["t_last"] < 40.0
+    from robofmu.cosim.results import read_results
+
+    t = read_results(str(out / "results.parquet"))
+    assert t["_status"] == "interrupted" and 1 < t["time"].size < 40001
+
+
+def test_ctrl_c_during_reference_keeps_what_was_computed(tmp_path):
+    out = tmp_path / "ref"
+    p = subprocess.Popen([sys.executable, "-m", "robofmu.cosim.cli", "reference", "--controller", "proposed",
+                          "--out", str(out), "--no-plots", "--t-end", "40"], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, start_new_session=True)
+    time.sleep(12.0)  # building the loop takes a few seconds, then CVODES works through 10 s pieces
+    os.killpg(p.pid, signal.SIGINT)
+    stdout, stderr = p.communicate(timeout=120)
+    assert p.returncode == 130, (p.returncode, stdout, stderr[-2000:])
+    assert "Traceback" not in stderr
+    lines = (out / "results.csv").read_text().splitlines()
+    assert lines[0].startswith("# status: interrupted")
+    s = json.loads((out / "summary.json").read_text())
+    assert s["status"] == "interrupted" and not s["complete"]
+
+
+def _corrupt(src, dst, how):
+    with zipfile.ZipFile(src) as z:
+        items = [(i, z.read(i.filename)) for i in z.infolist()]
+    if how == "truncated":
+        data = open(src, "rb").read()
+        open(dst, "wb").write(data[: len(data) // 2])
+        return
+    if how == "not-a-zip":
+        open(dst, "w").write("this is not an FMU\n")
+        return
+    with zipfile.ZipFile(dst, "w") as z:
+        for info, data in items:
+            name = info.filename
+            if how == "no-md" and name == "modelDescription.xml":
+                continue
+            if how == "no-binary" and name.startswith("binaries/"):
+                continue
+            if how == "bad-xml" and name == "modelDescription.xml":
+                data = data[: len(data) // 2]
+            if how == "wrong-guid" and name == "modelDescription.xml":
+                txt = data.decode()
+                i = txt.index('guid="{') + 7
+                data = (txt[:i] + "0" + txt[i + 1:]).encode()
+            z.writestr(info, data)
+
+
+@pytest.mark.parametrize("how, reason", [
+    ("truncated", "not a zip archive"),
+    ("not-a-zip", "not a zip archive"),
+    ("no-md", "no modelDescription.xml"),
+    ("bad-xml", "modelDescription.xml is not valid"),
+    ("no-binary", "no binary for this platform"),
+    ("wrong-guid", "cannot be instantiated"),
+])
+def test_a_bad_prebuilt_fmu_is_a_one_line_error(tmp_path, cache, how, reason):
+    from robofmu.cosim.scenario import parse_scenario, resolve_fmus
+
+    good = resolve_fmus(parse_scenario(PID), cache)["motor"]
+    bad = tmp_path / "motor.fmu"
+    _corrupt(good, str(bad), how)
+    scen = tmp_path / "s.toml"
+    scen.write_text(open(PID).read().replace('model = "dc_motor.py"', f'fmu = "{bad}"')
+                    .replace('model = "pid.py"', f'model = "{os.path.join(ROOT, "examples", "pid.py")}"')
+                    .replace('model = "setpoint.py"', f'model = "{os.path.join(ROOT, "examples", "setpoint.py")}"'))
+    r = cli("run", str(scen), "--out", str(tmp_path / "out"), env={"ROBOFMU_CACHE": cache})
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    err = r.stderr.strip().splitlines()
+    assert "Traceback" not in r.stderr and len(err) <= 2, r.stderr
+    assert str(scen) in r.stderr and "instances.motor" in r.stderr and reason in r.stderr, r.stderr
+
+
+def test_a_corrupt_cache_entry_is_rebuilt(tmp_path):
+    cache = str(tmp_path / "cache")
+    from robofmu.cosim.scenario import parse_scenario, resolve_fmus
+
+    first = resolve_fmus(parse_scenario(PID), cache)
+    path = first["pid"]
+    data = open(path, "rb").read()
+    open(path, "wb").write(data[: len(data) // 3])  # a truncated entry, as a full disk leaves it
+    r = cli("run", PID, "--out", str(tmp_path / "out"), "--no-plots", env={"ROBOFMU_CACHE": cache})
+    assert r.returncode == 0, r.stderr
+    assert "building pid FMU" in r.stderr
+    assert open(path, "rb").read() != data[: len(data) // 3] and zipfile.is_zipfile(path)
+
+
+def test_exit_codes(tmp_path, cache, monkeypatch):
+    env = {"ROBOFMU_CACHE": cache}
+    assert cli("run", PID, "--out", str(tmp_path / "ok"), "--no-plots", env=env).returncode == 0
+    bad = cli("run", PID, "--out", str(tmp_path / "x"), "--set", "pid.Kp=[1,", env=env)
+    assert bad.returncode == 2 and "--set" in bad.stderr and "Traceback" not in bad.stderr
+    diverge = cli("run", PID, "--out", str(tmp_path / "d"), "--no-plots", "--set", "motor.J=1e-9", env=env)
+    assert diverge.returncode == 1 and json.loads((tmp_path / "d" / "summary.json").read_text())["status"] == "incomplete"
+    # an internal error (a bug) is exit 3 with the traceback in a file, not on the screen
+    from robofmu.cosim import cli as C
+
+    def boom(args):
+        raise ZeroDivisionError("a bug")
+
+    monkeypatch.setattr(C, "_cmd_run", boom)
+    monkeypatch.setattr(C, "_parser", C._parser)
+    p = C._parser()
+    for action in p._subparsers._group_actions[0].choices.values():
+        if action.prog.endswith(" run"):
+            action.set_defaults(func=boom)
+    monkeypatch.setattr(C, "_parser", lambda: p)
+    assert C.main(["run", PID, "--out", str(tmp_path / "b")]) == 3
+
+
+@pytest.mark.parametrize("target", ["file", "unwritable"])
+def test_a_bad_out_fails_before_simulating(tmp_path, cache, target):
+    if target == "file":
+        out = tmp_path / "afile"
+        out.write_text("x")
+    else:
+        if os.geteuid() == 0:
+            pytest.skip("root can write anywhere; the folder check cannot fail")
+        d = tmp_path / "ro"
+        d.mkdir()
+        d.chmod(0o500)
+        out = d / "out"
+    t0 = time.time()
+    r = cli("run", PAPER, "--out", str(out), env={"ROBOFMU_CACHE": cache})
+    assert r.returncode == 2 and str(out) in r.stderr and "Traceback" not in r.stderr
+    assert time.time() - t0 < 30  # it did not simulate 40 s first
+    for cmd in (["reference", "--out", str(out)], ["build", "--out", str(out)],
+                ["export", os.path.join(ROOT, "examples", "dc_motor.py"), "--out", str(out)]):
+        r = cli(*cmd, timeout=120)
+        assert r.returncode == 2 and "Traceback" not in r.stderr, (cmd, r.stderr)
