@@ -92,7 +92,8 @@ def test_results_roundtrip(tmp_path, paper_runs):
     back = read_results(str(tmp_path / "results.csv"))
     for key in ("q", "tau", "omega", "omega_hat", "W_norm", "z1"):
         assert np.array_equal(back[key], sig[key])
-    assert json.loads((tmp_path / "summary.json").read_text()) == {"x": 1}
+    assert json.loads((tmp_path / "summary.json").read_text()) == {"status": "complete", "x": 1}
+    assert (tmp_path / "results.csv").read_text().startswith("# status: complete\n")
     assert not [p for p in os.listdir(tmp_path) if p.startswith(".tmp-")]
 
 
