@@ -17,14 +17,15 @@ _SRC = os.path.join(os.path.dirname(os.path.abspath(__file__)), "c", "stepper.c"
 _LIB = None
 _TRIED = False
 
-OK, GET, SET, LINK_BOUND, REC_GET, REC_BOUND, STEP, GETSTATE, SETSTATE = range(9)
+OK, GET, SET, LINK_BOUND, REC_GET, REC_BOUND, STEP, GETSTATE, SETSTATE, GETDER, SETDER = range(11)
 ORDERING_CODES = {"gauss-seidel": 0, "jacobi": 1, "gauss-seidel-pc": 2}
 
 
 class Link(ctypes.Structure):
     _fields_ = [("get", ctypes.c_void_p), ("src", ctypes.c_void_p), ("set", ctypes.c_void_p), ("dst", ctypes.c_void_p),
                 ("svr", ctypes.c_void_p), ("dvr", ctypes.c_void_p), ("n", ctypes.c_size_t), ("buf", ctypes.c_void_p),
-                ("save", ctypes.c_void_p), ("kind", ctypes.c_int)]
+                ("save", ctypes.c_void_p), ("kind", ctypes.c_int), ("gder", ctypes.c_void_p), ("sder", ctypes.c_void_p),
+                ("order", ctypes.c_void_p), ("dbuf", ctypes.c_void_p)]
 
 
 class Stepper(ctypes.Structure):
@@ -80,7 +81,7 @@ def load():
     f.argtypes = [ctypes.c_int, ctypes.c_double, ctypes.c_double, ctypes.c_long, ctypes.c_long, ctypes.c_long,
                   ctypes.c_long, ctypes.POINTER(Link), ctypes.c_int, ctypes.POINTER(Stepper), ctypes.c_int,
                   ctypes.POINTER(Rec), ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_long,
-                  ctypes.c_double, ctypes.POINTER(Outcome)]
+                  ctypes.c_double, ctypes.c_int, ctypes.POINTER(Outcome)]
     _LIB = f
     return f
 

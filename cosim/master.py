@@ -17,6 +17,12 @@ gauss-seidel-pc  predictor-corrector on top of gauss-seidel: save every FMU stat
               (u_k + u_{k+1}) / 2 held (Real links; Integer and Boolean keep u_k); second order in h
               for twice the cost (needs canGetAndSetFMUstate).
 
+With input_derivatives=True, every Real link whose source provides output derivatives
+(maxOutputDerivativeOrder >= 1) and whose destination canInterpolateInputs also carries the first
+derivative after each exchange (fmi2GetRealOutputDerivatives -> fmi2SetRealInputDerivatives, in the same
+feedthrough order): the destination then integrates its step with the input ramp u + u' (t - t_k)
+(first-order hold) instead of u held (FMI 2.0 only).
+
 An input that is neither connected nor given a start value keeps the FMU's own declared start.  The
 loop uses fmpy's raw fmi2/fmi3 calls on preallocated ctypes arrays; for graphs of FMI 2.0 FMUs it
 runs in C (cosim/c/stepper.c) on the function pointers fmpy resolved, with exactly the calls of the
@@ -329,6 +335,7 @@ class _Link:
     dst: _Side
     names: list  # (src element name, dst element name)
     feeds: bool  # some destination element is an input that an output of dst depends on directly
+    deriv: bool = False  # carries first derivatives too (input_derivatives)
 
     @property
     def real(self) -> bool:
@@ -345,7 +352,7 @@ class Master:
     def __init__(self, instances: list[InstanceSpec], connections: list[tuple[str, str]], h: float,
                  t_stop: float, t0: float = 0.0, ordering: str = "gauss-seidel", record: list[str] | None = None,
                  record_every: int = 1, bound: float = 1e8, check_inputs: bool = False, where: str = "cosim",
-                 compiled: bool = True, final: list[str] | None = None):
+                 compiled: bool = True, final: list[str] | None = None, input_derivatives: bool = False):
         if not (isinstance(h, (int, float)) and math.isfinite(h) and h > 0):
             raise CosimError(f"{where}: step = {h!r}: the communication step must be a finite number > 0")
         if not (math.isfinite(t_stop) and math.isfinite(t0) and t_stop > t0):
@@ -384,6 +391,19 @@ class Master:
                 self._cleanups.append(weakref.finalize(self, shutil.rmtree, d, True))
             self.inst[s.name] = _Inst(s, d)
         self._resolve_connections(connections, check_inputs)
+        self.input_derivatives = bool(input_derivatives)
+        if self.input_derivatives and ordering == "gauss-seidel-pc":
+            raise CosimError(f"{where}: input_derivatives with ordering gauss-seidel-pc: the predictor-corrector already "
+                             "averages the inputs; use gauss-seidel or jacobi with input derivatives")
+        if self.input_derivatives:
+            for L in self.links:
+                si, di = L.src.inst, L.dst.inst
+                L.deriv = (L.real and si.fmi == 2 and di.fmi == 2
+                           and int(si.md.coSimulation.maxOutputDerivativeOrder or 0) >= 1
+                           and bool(di.md.coSimulation.canInterpolateInputs))
+                if L.deriv:
+                    L.order = (ctypes.c_int * max(L.src.n, 1))(*([1] * L.src.n))
+                    L.dbuf = _arr(REAL, L.src.n)
         self._resolve_start()
         self._resolve_record(record)
         self._final = []  # (name, side) read once when the run ends (e.g. the learned weights x.W)
@@ -591,6 +611,16 @@ class Master:
             inst.exit_init(self.t0, self._call)
         self._setup = None
 
+    def _xfer_derivatives(self, links, t: float):
+        """After the value exchange: the first derivatives of the links that carry them."""
+        for L in links:
+            if L.deriv:
+                s, d = L.src.inst.slave, L.dst.inst.slave
+                self._call(L.src.inst, "fmi2GetRealOutputDerivatives", t, s.fmi2GetRealOutputDerivatives, s.component,
+                           L.src.vr, L.src.nvr, L.order, L.dbuf)
+                self._call(L.dst.inst, "fmi2SetRealInputDerivatives", t, d.fmi2SetRealInputDerivatives, d.component,
+                           L.dst.vr, L.dst.nvr, L.order, L.dbuf)
+
     def _xfer(self, L: _Link, t: float, check: bool = True):
         self._call(L.src.inst, L.src.get_name, t, L.src.get)
         if check and L.real and not (np.max(np.abs(L.src.view)) <= self.bound):
@@ -696,6 +726,8 @@ class Master:
             if gs:
                 for L in links:
                     self._xfer(L, t)
+                if self.input_derivatives and not last:
+                    self._xfer_derivatives(links, t)
                 if k % m == 0 or last:
                     self._record(data, times, row, t)
                     row += 1
@@ -712,6 +744,8 @@ class Master:
                 for L in links:
                     L.transfer()
                     self._call(L.dst.inst, L.dst.set_name, t, L.dst.set)
+                if self.input_derivatives and not last:
+                    self._xfer_derivatives(links, t)
             if last:
                 return k, row
             if pc:
@@ -778,7 +812,11 @@ class Master:
             get, set_ = L.src.inst.fname("Get", L.src.kind), L.dst.inst.fname("Set", L.dst.kind)
             clinks[j] = cstep.Link(cstep.fn_pointer(s_, get), s_.component, cstep.fn_pointer(d_, set_),
                                    d_.component, cstep.address(L.src.vr), cstep.address(L.dst.vr), L.src.n,
-                                   cstep.address(L.src.buf), cstep.address(saves[j]), kind)
+                                   cstep.address(L.src.buf), cstep.address(saves[j]), kind,
+                                   cstep.fn_pointer(s_, "fmi2GetRealOutputDerivatives") if L.deriv else None,
+                                   cstep.fn_pointer(d_, "fmi2SetRealInputDerivatives") if L.deriv else None,
+                                   cstep.address(L.order) if L.deriv else None,
+                                   cstep.address(L.dbuf) if L.deriv else None)
         handles = dict((id(i), st) for i, st in states)
         csteps = (cstep.Stepper * len(insts))()
         for i, inst in enumerate(insts):
@@ -798,7 +836,8 @@ class Master:
         while k <= K:
             k_end = min(K, k + chunk - 1)
             run_c(cstep.ORDERING_CODES[self.ordering], t0, h, k, k_end, K, self.record_every, clinks, len(links), csteps,
-                  len(insts), crecs, len(self.rec), data.ctypes.data, times.ctypes.data, data.shape[1], row, self.bound, out)
+                  len(insts), crecs, len(self.rec), data.ctypes.data, times.ctypes.data, data.shape[1], row, self.bound,
+                  1 if self.input_derivatives else 0, out)
             k, row = out.k, out.row
             rows[0] = row
             if out.kind != cstep.OK:
@@ -808,6 +847,11 @@ class Master:
 
     def _compiled_failure(self, out, links, insts, t) -> str:
         status = STATUS.get(out.status, out.status)
+        if out.kind in (cstep.GETDER, cstep.SETDER):
+            L = links[out.index]
+            inst = L.src.inst if out.kind == cstep.GETDER else L.dst.inst
+            fname = "fmi2GetRealOutputDerivatives" if out.kind == cstep.GETDER else "fmi2SetRealInputDerivatives"
+            return f"{inst.label}: {fname} returned {status} at t = {t:.10g} s"
         if out.kind in (cstep.GET, cstep.SET):
             L = links[out.index]
             side = L.src if out.kind == cstep.GET else L.dst

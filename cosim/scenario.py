@@ -40,7 +40,7 @@ else:  # pragma: no cover
 
 TOP_KEYS = {"scenario", "build", "instances"}
 SCENARIO_KEYS = {"base", "description", "start_time", "stop_time", "step", "ordering", "output_interval", "bound",
-                 "connections", "record", "report", "reference", "fmi"}
+                 "connections", "record", "report", "reference", "fmi", "input_derivatives"}
 INSTANCE_KEYS = {"model", "fmu", "start", "build"}
 REPORTS = ("auto", "paper", "generic", "none")
 _NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
@@ -87,6 +87,7 @@ class Scenario:
     build: dict
     fmi: int = 2  # FMI version of the FMUs robofmu builds for this scenario
     ssp: str | None = None  # the SSP archive this scenario was read from
+    input_derivatives: bool = False  # links carry first derivatives (first-order hold) where the FMUs can
 
     @property
     def record_every(self) -> int:
@@ -252,6 +253,12 @@ def scenario_from_dict(d: dict, file: str) -> Scenario:
     fmi = sc.get("fmi", 2)
     if fmi not in (2, 3) or isinstance(fmi, bool):
         raise ScenarioError(file, "scenario.fmi", fmi, "the FMI version of the FMUs robofmu builds: 2 or 3")
+    ider = sc.get("input_derivatives", False)
+    if not isinstance(ider, bool):
+        raise ScenarioError(file, "scenario.input_derivatives", ider, "must be true or false")
+    if ider and ordering == "gauss-seidel-pc":
+        raise ScenarioError(file, "scenario.input_derivatives", ider, "not with ordering gauss-seidel-pc (it already "
+                            "averages the inputs); use gauss-seidel or jacobi")
     build = _table(file, "build", d.get("build", {}))
     insts = _table(file, "instances", d.get("instances", {}))
     if not insts:
@@ -328,7 +335,7 @@ def scenario_from_dict(d: dict, file: str) -> Scenario:
                 raise ScenarioError(file, f"{where}.{field_}", e.value, e.reason) from None
             checked.append(inst.build)
     return Scenario(file, desc, t0, t1, h, ordering, dout, bound, instances, connections, record, report, ref, build,
-                    int(fmi))
+                    int(fmi), input_derivatives=ider)
 
 
 def check_experiment(file, t0, t1, h, ordering, dout, bound, key="scenario"):
@@ -570,7 +577,8 @@ def make_master(sc: Scenario, fmus: dict, record=None, compiled: bool = True, fi
     try:
         return Master([InstanceSpec(n, fmus[n], dict(i.start)) for n, i in sc.instances.items()], sc.connections,
                       sc.step, sc.stop_time, sc.start_time, sc.ordering, record if record is not None else sc.record,
-                      sc.record_every, sc.bound, where=sc.path, compiled=compiled, final=final)
+                      sc.record_every, sc.bound, where=sc.path, compiled=compiled, final=final,
+                      input_derivatives=sc.input_derivatives)
     except CosimError as e:
         raise ScenarioError(sc.path, "scenario", os.path.basename(sc.path), str(e).replace(f"{sc.path}: ", "")) from None
 
@@ -608,10 +616,17 @@ def apply_overrides(sc: Scenario, overrides: dict | None) -> None:
     the checks of the file's [scenario] table."""
     if not overrides:
         return
+    overrides = dict(overrides)
     keys = ("start_time", "stop_time", "step", "ordering", "output_interval", "bound")
+    if "input_derivatives" in overrides:
+        v = overrides.pop("input_derivatives")
+        if not isinstance(v, bool):
+            raise ScenarioError(str(sc.path), "override input_derivatives", v, "must be true or false")
+        sc.input_derivatives = v
     for k, v in overrides.items():
         if k not in keys:
-            raise ScenarioError(str(sc.path), f"override {k}", v, f"cannot be overridden; known: {list(keys)}")
+            raise ScenarioError(str(sc.path), f"override {k}", v,
+                                f"cannot be overridden; known: {list(keys) + ['input_derivatives']}")
     vals = {k: overrides.get(k, getattr(sc, k)) for k in keys}
     if "step" in overrides and "output_interval" not in overrides:
         h = overrides["step"]
@@ -619,6 +634,8 @@ def apply_overrides(sc: Scenario, overrides: dict | None) -> None:
     new = check_experiment(str(sc.path), vals["start_time"], vals["stop_time"], vals["step"], vals["ordering"],
                            vals["output_interval"], vals["bound"], key="override")
     sc.start_time, sc.stop_time, sc.step, sc.ordering, sc.output_interval, sc.bound = new
+    if sc.input_derivatives and sc.ordering == "gauss-seidel-pc":
+        raise ScenarioError(str(sc.path), "override input_derivatives", True, "not with ordering gauss-seidel-pc")
 
 
 def run(path_or_scenario, out_dir: str | None = None, fmu_cache_dir: str | None = None, progress: bool = True,

@@ -219,9 +219,10 @@ def test_previous_results_never_pass_for_a_new_run(tmp_path, cache):
 # accuracy and convergence against the monolithic CVODES reference (2 s)
 
 
-def _errors(tmp_path, cache, ref, ordering, h, T=2.0):
+def _errors(tmp_path, cache, ref, ordering, h, T=2.0, foh=False):
     r = run(PAPER, None, fmu_cache_dir=cache, progress=False, quiet=True, isolate=False,
-            overrides={"stop_time": T, "step": h, "ordering": ordering, "output_interval": 1e-3 if h <= 1e-3 else h})
+            overrides={"stop_time": T, "step": h, "ordering": ordering, "output_interval": 1e-3 if h <= 1e-3 else h,
+                       "input_derivatives": foh})
     sig = r.loops["proposed"]
     assert r.complete, r.result.message
     idx = np.rint(sig["time"] / 1e-3).astype(int)
@@ -245,25 +246,36 @@ def test_orderings_converge(tmp_path, cache, reference_2s, ordering, h):
     assert order > expect - 0.3, (ordering, e1, e2, order)
 
 
+@pytest.mark.parametrize("ordering, h", [("gauss-seidel", 1e-3), ("gauss-seidel", 5e-4)])
+def test_input_derivatives_make_the_coupling_more_accurate(tmp_path, cache, reference_2s, ordering, h):
+    """First-order hold on every link (the FMUs' output derivatives set as input derivatives) against inputs
+    held: the error against the monolithic reference shrinks."""
+    ref = reference_2s["proposed"]
+    _, t_zoh = _errors(tmp_path, cache, ref, ordering, h)
+    _, t_foh = _errors(tmp_path, cache, ref, ordering, h, foh=True)
+    assert t_foh < 0.3 * t_zoh, (t_zoh, t_foh)  # the torque after the transient (t >= 0.5 s)
+
+
 # --------------------------------------------------------------------------------------------
 # the compiled inner loop (cosim/c/stepper.c) against the Python reference loop
 
 
-def _paper_master(cache, ordering, h, t_end, compiled, record=None, record_every=3):
+def _paper_master(cache, ordering, h, t_end, compiled, record=None, record_every=3, foh=False):
     from robofmu.cosim.scenario import make_master, prepare
 
     sc, fmus, _ = prepare(PAPER, cache, overrides={"stop_time": t_end, "step": h, "ordering": ordering,
-                                                   "output_interval": h * record_every})
+                                                   "output_interval": h * record_every, "input_derivatives": foh})
     return make_master(sc, fmus, record=record, compiled=compiled)
 
 
-@pytest.mark.parametrize("ordering, h, t_end", [("gauss-seidel", 1e-3, 2.0), ("jacobi", 2e-4, 1.0),
-                                                ("gauss-seidel-pc", 2e-4, 1.0)])
-def test_compiled_loop_is_bit_identical_to_python_loop(cache, ordering, h, t_end):
+@pytest.mark.parametrize("ordering, h, t_end, foh", [("gauss-seidel", 1e-3, 2.0, False), ("jacobi", 2e-4, 1.0, False),
+                                                     ("gauss-seidel-pc", 2e-4, 1.0, False), ("gauss-seidel", 1e-3, 1.0, True),
+                                                     ("jacobi", 5e-4, 0.5, True)])
+def test_compiled_loop_is_bit_identical_to_python_loop(cache, ordering, h, t_end, foh):
     from robofmu.cosim import cstep
 
     assert cstep.load() is not None  # gcc is a requirement of robofmu; the C loop must build
-    a, b = (_paper_master(cache, ordering, h, t_end, c).run() for c in (False, True))
+    a, b = (_paper_master(cache, ordering, h, t_end, c, foh=foh).run() for c in (False, True))
     assert a.complete and b.complete and a.steps == b.steps
     assert np.array_equal(a.time, b.time) and np.array_equal(a.data, b.data)
     K = int(round(t_end / h))

@@ -14,6 +14,8 @@ typedef int (*rf_set_t)(void *, const unsigned int *, size_t, const void *);
 typedef int (*rf_step_t)(void *, double, double, int);
 typedef int (*rf_getstate_t)(void *, void **);
 typedef int (*rf_setstate_t)(void *, void *);
+typedef int (*rf_getder_t)(void *, const unsigned int *, size_t, const int *, double *);
+typedef int (*rf_setder_t)(void *, const unsigned int *, size_t, const int *, const double *);
 
 typedef struct {
     rf_get_t get; /* fmi2GetReal, or fmi2GetInteger for kind 1 (Integer and Boolean are int in FMI 2) */
@@ -26,6 +28,10 @@ typedef struct {
     void *buf;    /* double[n] (kind 0) or int[n] (kind 1) */
     double *save; /* predictor-corrector: the inputs u_k of this link (kind 0 only) */
     int kind;     /* 0: Real, 1: Integer/Boolean (not bound-checked, not averaged) */
+    rf_getder_t gder; /* input derivatives: fmi2GetRealOutputDerivatives of the source, or NULL */
+    rf_setder_t sder; /* fmi2SetRealInputDerivatives of the destination */
+    const int *order; /* n ones */
+    double *dbuf;     /* the n derivatives */
 } rf_link;
 
 typedef struct {
@@ -47,7 +53,7 @@ typedef struct {
 } rf_rec;
 
 enum { RF_OK = 0, RF_GET = 1, RF_SET = 2, RF_LINK_BOUND = 3, RF_REC_GET = 4, RF_REC_BOUND = 5, RF_STEP = 6,
-       RF_GETSTATE = 7, RF_SETSTATE = 8 };
+       RF_GETSTATE = 7, RF_SETSTATE = 8, RF_GETDER = 9, RF_SETDER = 10 };
 enum { RF_GAUSS_SEIDEL = 0, RF_JACOBI = 1, RF_GAUSS_SEIDEL_PC = 2 };
 
 typedef struct {
@@ -127,6 +133,25 @@ static int exchange(const rf_link *links, int nlinks, rf_outcome *out) {
     return 0;
 }
 
+/* first derivatives of the links that carry them (after the value exchange, same order) */
+static int derivatives(const rf_link *links, int nlinks, rf_outcome *out) {
+    for (int j = 0; j < nlinks; ++j) {
+        const rf_link *L = &links[j];
+        if (!L->gder) continue;
+        int st = L->gder(L->src, L->svr, L->n, L->order, L->dbuf);
+        if (st > 1) {
+            out->kind = RF_GETDER, out->index = j, out->status = st;
+            return 1;
+        }
+        st = L->sder(L->dst, L->dvr, L->n, L->order, L->dbuf);
+        if (st > 1) {
+            out->kind = RF_SETDER, out->index = j, out->status = st;
+            return 1;
+        }
+    }
+    return 0;
+}
+
 /* ordering RF_GAUSS_SEIDEL: links in feedthrough order, each get immediately followed by its set;
  * RF_JACOBI: all gets, record, then all sets; RF_GAUSS_SEIDEL_PC: Gauss-Seidel, then per step:
  * save the FMU states, step, exchange at t + h, restore, set the averaged inputs, step again.
@@ -135,7 +160,7 @@ __attribute__((visibility("default"))) void rf_run(int ordering, double t0, doub
                                                    long record_every, const rf_link *links, int nlinks,
                                                    const rf_stepper *steppers, int nsteppers, const rf_rec *recs,
                                                    int nrecs, double *data, double *times, size_t ncols, long row,
-                                                   double bound, rf_outcome *out) {
+                                                   double bound, int with_derivatives, rf_outcome *out) {
     int jacobi = ordering == RF_JACOBI;
     out->kind = RF_OK, out->index = out->element = out->status = 0;
     for (; k <= k_end; ++k) {
@@ -162,6 +187,7 @@ __attribute__((visibility("default"))) void rf_run(int ordering, double t0, doub
                 return;
             }
         }
+        if (!jacobi && with_derivatives && !last && derivatives(links, nlinks, out)) return;
         if (k % record_every == 0 || last) {
             if (record(recs, nrecs, data, times, ncols, row, t, bound, out)) return;
             ++row;
@@ -176,6 +202,7 @@ __attribute__((visibility("default"))) void rf_run(int ordering, double t0, doub
                     return;
                 }
             }
+            if (with_derivatives && !last && derivatives(links, nlinks, out)) return;
         }
         if (last) {
             out->k = k + 1;

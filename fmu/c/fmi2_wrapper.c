@@ -944,7 +944,10 @@ fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReferenc
         }
     }
     CALL(rf_core_output_derivatives(S, fname));
-    for (i = 0; i < nvr; i++) value[i] = S->s.ydot[rf_vars[vr[i]].index];
+    for (i = 0; i < nvr; i++) {
+        value[i] = S->s.ydot[rf_vars[vr[i]].index];
+        if (rf_core_check_output_derivative(S, fname, rf_vars[vr[i]].index) != RF_OK) status = fmi2Warning;
+    }
 END:
     return status;
 }

@@ -1191,7 +1191,10 @@ fmi3Status fmi3GetOutputDerivatives(fmi3Instance instance, const fmi3ValueRefere
     CALL(rf_core_output_derivatives(S, fname));
     for (i = 0; i < nValueReferences; i++) {
         const rf_var3_t *v = &rf_vars3[valueReferences[i]];
-        for (j = 0; j < rf_size3(v); j++) values[k++] = S->s.ydot[rf_elem(v, j)];
+        for (j = 0; j < rf_size3(v); j++) {
+            values[k++] = S->s.ydot[rf_elem(v, j)];
+            if (rf_core_check_output_derivative(S, fname, rf_elem(v, j)) != RF_OK) status = fmi3Warning;
+        }
     }
 END:
     return status;

@@ -254,17 +254,21 @@ RF_MAYBE_UNUSED static void rf_core_update_du_flag(rf_data_t *d) {
     }
 }
 
-/* S->s.ydot = d/dt output at the current point (inputs ramp with du) */
+/* S->s.ydot = d/dt output at the current point (inputs ramp with du); the callers check the values they
+ * return (an output that is not asked for, such as a norm at 0, may have no derivative) */
 RF_MAYBE_UNUSED static int rf_core_output_derivatives(rf_instance_t *S, const char *fname) {
-    int bad;
     if (rf_output_der(&S->work, S->d.time, S->d.x, S->d.u, S->d.du, S->d.p, S->s.ydot) != 0) {
         RF_CORE_ERROR(fname, "the model's output derivative function failed");
         return RF_ERROR;
     }
-    bad = rf_first_nonfinite(S->s.ydot, RF_NY);
-    if (bad >= 0) {
-        rf_core_log(S, RF_WARNING, fname, "derivative of output %s = %g is not finite", rf_var_name(RF_ARRAY_Y, bad),
-                    S->s.ydot[bad]);
+    return RF_OK;
+}
+
+/* warn about a non-finite derivative of output index `index` that is being returned */
+RF_MAYBE_UNUSED static int rf_core_check_output_derivative(rf_instance_t *S, const char *fname, int index) {
+    if (!isfinite(S->s.ydot[index])) {
+        rf_core_log(S, RF_WARNING, fname, "derivative of output %s = %g is not finite", rf_var_name(RF_ARRAY_Y, index),
+                    S->s.ydot[index]);
         return RF_WARNING;
     }
     return RF_OK;
