@@ -15,6 +15,7 @@ import multiprocessing as mp
 import os
 import signal
 import sys
+import threading
 
 import numpy as np
 
@@ -63,13 +64,15 @@ def run_isolated(master: Master, progress: bool = False) -> CosimResult:
     parent, child = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_child, args=(master, sink, child, progress), daemon=True)
     interrupted = False
-    old = signal.getsignal(signal.SIGINT)
+    main = threading.current_thread() is threading.main_thread()  # signal handlers: main thread only
+    old = signal.getsignal(signal.SIGINT) if main else None
 
     def on_sigint(signum, frame):  # the child gets the same signal and stops at its next chunk
         nonlocal interrupted
         interrupted = True
 
-    signal.signal(signal.SIGINT, on_sigint)
+    if main:
+        signal.signal(signal.SIGINT, on_sigint)
     try:
         proc.start()
         child.close()
@@ -84,7 +87,8 @@ def run_isolated(master: Master, progress: bool = False) -> CosimResult:
                 break
         proc.join()
     finally:
-        signal.signal(signal.SIGINT, old)
+        if main:
+            signal.signal(signal.SIGINT, old)
         for c in master._cleanups:
             c()
     rows = int(sink.rows[0])
