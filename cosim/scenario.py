@@ -202,7 +202,7 @@ def parse_scenario(path: str) -> Scenario:
 def load_with_base(file: str, _seen=None) -> dict:
     """The scenario table of `file`, deep-merged over its `[scenario] base` file (recursively): a variant
     names the scenario it changes and gives only what differs (lists such as connections replace)."""
-    d = load_toml(file, "scenario", TOP_KEYS)
+    d = load_toml(file, "scenario", TOP_KEYS | {"controllers", "plant"})  # old sections: a hint below
     base = d.get("scenario", {}).get("base") if isinstance(d.get("scenario"), dict) else None
     if base is None:
         return d
@@ -226,10 +226,18 @@ def load_with_base(file: str, _seen=None) -> dict:
 def scenario_from_dict(d: dict, file: str) -> Scenario:
     """Check a scenario table (everything that can be checked without the FMUs)."""
     for k in d:
+        if k in ("controllers", "plant"):
+            raise ScenarioError(file, k, "[" + k + "]", "scenarios are FMU graphs now: give [instances.<name>] tables "
+                                "(model = \"plant\", \"proposed\", ...) and [scenario] connections (docs/scenario.md)")
         if k not in TOP_KEYS:
             raise ScenarioError(file, k, d[k], f"unknown section; known: {sorted(TOP_KEYS)}")
     sc = _table(file, "scenario", d.get("scenario", {}))
+    renamed = {"plots": "report (\"auto\", \"paper\", \"generic\" or \"none\")",
+               "controllers": "[instances.<name>] tables and connections"}
     for k in sc:
+        if k in renamed:
+            raise ScenarioError(file, f"scenario.{k}", sc[k], f"not a key of this release; use {renamed[k]} "
+                                "(docs/scenario.md)")
         if k not in SCENARIO_KEYS:
             raise ScenarioError(file, f"scenario.{k}", sc[k], f"unknown key; known: {sorted(SCENARIO_KEYS)}")
     if "stop_time" not in sc:
