@@ -106,14 +106,18 @@ def model_what(path: str, name: str | None, fmi: int = 2) -> dict:
 
 
 def build_builtin(kind: str, build: dict, path: str, fmi: int = 2) -> str:
-    """Build the FMU of a built-in model (robots/config.py) at `path`."""
+    """Build the FMU of a built-in model (robots/config.py) at `path`, with the build's DefaultExperiment
+    (robots.stability.default_experiment: cached on disk per build table)."""
     from robofmu.fmu.build import build_fmu
     from robofmu.robots.config import config_from_dict
+    from robofmu.robots.stability import default_experiment
 
     cfg = config_from_dict(build, where="build")
     blk = cfg.make_block(kind, builtin_stem(kind))
     kw = {"fmi_version": fmi} if fmi != 2 else {}
-    build_fmu(blk, path, extra_cflags=["-O3"], jobs=1, **kw)
+    # DefaultExperiment: the build's suggested step (the Jacobi stability limit of both controllers' loops, the
+    # same in every FMU of one build table), start/stop/tolerance
+    build_fmu(blk, path, extra_cflags=["-O3"], jobs=1, **default_experiment(build), **kw)
     return path
 
 

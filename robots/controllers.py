@@ -12,6 +12,10 @@ comparison  the controller of the paper's ref. [6] as given in Section 4:
 model-based tau_0 of eq. (13): -S1 - K2 z2 + J^T f + C alpha + G + M alpha' with the nominal model and
             the true disturbance (an ideal baseline; not implementable on a real robot).
 
+On an arm other than the paper's 2-link table the defaults are derived from its inertia
+(derived_defaults; docs/model.md, "n joints"): K2 and the observer gain L0 from a target bandwidth,
+the adaptation and leakage at the paper's rates, 256 random RBF centres in the 4n inputs.
+
 alpha' is derived exactly: alpha depends on (x1, int z1, t), so alpha' = d alpha/dx1 x2 +
 d alpha/d(int z1) z1 + d alpha/dt, with no acceleration and no numerical differentiation.
 
@@ -21,6 +25,7 @@ obeys gamma' = l(x) (W^T S + eps_bar - tau - gamma - h(x)) (23)-(24).  Paper: L0
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 
 import casadi as ca
@@ -58,7 +63,8 @@ class ControllerConfig:
     observer_gain: tuple = (100.0, 10.0)  # L0 in l(x) = diag(L0) M^-1, paper: diag(0.01, 0.1)^-1
     eps_bar: tuple = (0.0, 0.0)
     f_bar: tuple = (2.0, 2.5)  # comparison: bound on |f| per channel (paper's f: |f1| <= 2, |f2| <= 2.5)
-    boundary_layer: float = 0.01  # comparison: 0 = sgn(z2); > 0: sat(z2 / boundary_layer) (docs/model.md)
+    boundary_layer: float | tuple = 0.01  # comparison: 0 = sgn(z2); > 0: sat(z2 / boundary_layer) (docs/model.md);
+    # one value for every joint (the paper's) or one per joint (the derived n-joint default)
     network: dict | None = None  # centre layout, see rbf.make_centres; None = 2-level lattice on [-1, 1]
     substeps: int = 1  # substeps per communication step in `step`
     discretization: str = "rk4"  # `step`: "rk4" (classic RK4, inputs held) or "exponential-euler" (one network
@@ -107,8 +113,9 @@ def validate_controller(c: ControllerConfig) -> None:
     _vector("f_bar", c.f_bar, force_dim(c.arm), allow_zero=True)
     if not (np.isfinite(c.eta) and c.eta > 0):
         raise ModelError("eta", c.eta, "RBF width must be > 0")
-    if not (np.isfinite(c.boundary_layer) and c.boundary_layer >= 0):
-        raise ModelError("boundary_layer", c.boundary_layer, "must be >= 0 (0 = sign function)")
+    bl = np.atleast_1d(np.asarray(c.boundary_layer, dtype=float))
+    if bl.ndim != 1 or bl.size not in (1, n) or not (np.all(np.isfinite(bl)) and np.all(bl >= 0)):
+        raise ModelError("boundary_layer", c.boundary_layer, f"must be >= 0 (0 = sign function): one value or {n}")
     if int(c.substeps) != c.substeps or c.substeps < 1:
         raise ModelError("substeps", c.substeps, "must be a positive integer")
     if c.discretization not in DISCRETIZATIONS:
@@ -123,8 +130,73 @@ def validate_controller(c: ControllerConfig) -> None:
             raise ModelError(f"components.{part}", on, "must be true or false")
 
 
+# Defaults for an arm other than the paper's 2-link chain (docs/model.md, "n joints"): the paper's
+# rates K1 = 30 1/s and Ks = 5 1/s, and K2, L0 from the arm's own mass matrix at the start state so that
+# the fastest eigenvalue of K2 M(q0)^-1 is VELOCITY_BANDWIDTH and that of diag(L0) M(q0)^-1 is
+# OBSERVER_BANDWIDTH.
+VELOCITY_BANDWIDTH = 100.0  # 1/s
+OBSERVER_BANDWIDTH = 100.0  # 1/s
+DEFAULT_NODES = 256  # random centres in the 4n inputs for n != 2 (the paper's N)
+PAPER = {"K2": 30.0, "gamma": 0.1, "sigma": 0.2, "nodes": 256}
+
+
+def is_paper_arm(arm) -> bool:
+    """The paper's settings apply as published to a planar 2-link table (the preset and its variants)."""
+    return isinstance(arm, Arm) and arm.n == 2
+
+
+def disturbance_bound(sig) -> tuple:
+    """|bias| + |amplitude| + |step| per channel of a SinusoidStep: a bound on |f_i(t)| (the paper's f gives
+    [2, 2.5], its f_bar)."""
+    a = np.abs(sig.as_array())  # 6 x channels: bias, amplitude, frequency, phase, step, step_time
+    return tuple(float(v) for v in a[0] + a[1] + a[4])
+
+
+def derived_defaults(arm, q0=None, f_bound=None, nodes: int | None = None, bandwidth: float = VELOCITY_BANDWIDTH,
+                     observer_bandwidth: float = OBSERVER_BANDWIDTH) -> dict:
+    """Per-joint default gains of an n-joint arm from its inertia at q0 (docs/model.md, "n joints").
+
+    m_i = 1 / (M(q0)^-1)_ii, the inertia joint i feels while the others move freely, and kappa = the largest
+    eigenvalue of diag(m) M(q0)^-1 (between 1 and n: the coupling of the joints):
+        K2 = bandwidth / kappa * m              fastest eigenvalue of K2 M(q0)^-1 = bandwidth
+        L0 = observer_bandwidth / kappa * m     fastest eigenvalue of l(x) M = diag(L0) M(q0)^-1 = observer_bandwidth
+        K1 = 30, Ks = 5 (1/s, the paper's; rates do not depend on the arm)
+        gamma_i = 0.1 (K2_i / 30) (256 / N)     the paper's adaptation rate gamma ||S||^2 / K2 (||S||^2 ~ N)
+        sigma_i = 0.2 * 0.1 / gamma_i           the paper's leakage rate gamma sigma = 0.02 1/s
+        f_bar = f_bound (the configured disturbance's bound per channel; 2.5 N if unknown)
+        boundary_layer_i = max(0.01, (|J(q0)|^T f_bar)_i / K2_i) per joint: the robust term's slope inside the
+                         layer stays below K2 (the paper's 0.01 rad/s would make it the stiffest part)
+        network: N = nodes (256) random centres in [-1, 1]^(4n), seed 0
+    """
+    from .plant import arm_dynamics, default_q0
+
+    fns = arm_dynamics(arm)
+    n, nf = fns.n, fns.force_dim
+    pa = arm.parameter_vector() if isinstance(arm, Arm) else np.zeros(0)
+    q0 = default_q0(arm) if q0 is None else np.asarray(q0, dtype=float).ravel()
+    for name, v in (("bandwidth", bandwidth), ("observer_bandwidth", observer_bandwidth)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+            raise ModelError(f"controller.{name}", v, "a target rate in 1/s: a finite number > 0")
+    N = int(nodes or DEFAULT_NODES)
+    M = np.asarray(fns.mass_matrix(q0, pa), dtype=float)
+    m = 1.0 / np.diag(np.linalg.inv(M))
+    kappa = float(np.max(np.linalg.eigvals(np.diag(m) @ np.linalg.inv(M)).real))
+    K2 = bandwidth / kappa * m
+    L0 = observer_bandwidth / kappa * m
+    gamma = PAPER["gamma"] * (K2 / PAPER["K2"]) * (PAPER["nodes"] / N)
+    sigma = PAPER["sigma"] * PAPER["gamma"] / gamma
+    f_bar = np.asarray(f_bound if f_bound is not None else (2.5,) * nf, dtype=float)
+    J = np.asarray(fns.jacobian(q0, pa), dtype=float)
+    bl = np.maximum(0.01, (np.abs(J).T @ np.abs(f_bar)) / K2)
+    return {"K1": (30.0,) * n, "K2": tuple(K2), "Ks": (5.0,) * n, "gamma": tuple(gamma), "sigma": tuple(sigma),
+            "observer_gain": tuple(L0), "eps_bar": (0.0,) * n, "f_bar": tuple(float(v) for v in f_bar),
+            "boundary_layer": tuple(float(v) for v in bl), "network": {"layout": "random", "nodes": N, "seed": 0}}
+
+
 def controller_config(kind: str, **overrides) -> ControllerConfig:
-    """The paper's settings for `kind`, with overrides; scalars broadcast, bad values raise ModelError."""
+    """The paper's settings for `kind` (a planar 2-link arm) or the derived per-joint defaults of any other
+    arm (derived_defaults at its default start state), with overrides; scalars broadcast, bad values raise
+    ModelError."""
     if kind not in KINDS:
         raise ModelError("controller", kind, f"unknown controller; known: {list(KINDS)}")
     known = set(ControllerConfig.__dataclass_fields__) - {"kind"}
@@ -134,12 +206,12 @@ def controller_config(kind: str, **overrides) -> ControllerConfig:
     c = ControllerConfig(kind=kind)
     arm = overrides.get("arm", c.arm)
     n = arm_n(arm)
-    if n != 2:  # the paper defaults are for 2 joints: broadcast per-joint defaults
-        base = {k: (getattr(c, k)[0],) * n for k in ("K1", "K2", "Ks", "gamma", "sigma", "observer_gain", "eps_bar")}
-        base["network"] = {"layout": "random", "nodes": 256, "seed": 0}
-        c = replace(c, **base)
-    if force_dim(arm) != len(c.f_bar):
-        c = replace(c, f_bar=(max(c.f_bar),) * force_dim(arm))
+    if not is_paper_arm(arm):
+        nodes = None
+        net = overrides.get("network")
+        if isinstance(net, dict) and net.get("layout", "lattice") == "random" and "nodes" in net:
+            nodes = net["nodes"] if isinstance(net["nodes"], int) and net["nodes"] > 0 else None
+        c = replace(c, **derived_defaults(arm, nodes=nodes))
     c = replace(c, **overrides)
     vec = {}
     for name in ("K1", "K2", "Ks", "gamma", "observer_gain"):
@@ -147,6 +219,13 @@ def controller_config(kind: str, **overrides) -> ControllerConfig:
     for name in ("sigma", "eps_bar"):
         vec[name] = _vector(name, getattr(c, name), n, allow_zero=True)
     vec["f_bar"] = _vector("f_bar", c.f_bar, force_dim(c.arm), allow_zero=True)
+    if np.ndim(c.boundary_layer) > 0:  # per joint (a scalar stays one parameter, as in the paper's FMU)
+        vec["boundary_layer"] = _vector("boundary_layer", c.boundary_layer, n, allow_zero=True)
+    else:
+        try:
+            vec["boundary_layer"] = float(c.boundary_layer)
+        except (TypeError, ValueError):
+            raise ModelError("boundary_layer", c.boundary_layer, "must be a number >= 0 or one per joint") from None
     return replace(c, **vec).validated()
 
 

@@ -33,32 +33,84 @@ def declare_arm_numbers(m: Model, arm, what: str, tunable: bool = True):
     return ca.MX(0, 1), scale
 
 
+def default_q0(arm) -> np.ndarray:
+    """Start angles when none are given: eq. (39) for the paper's 2-link chain, else 0 for every joint
+    whose range holds 0 and the middle of the range for the others (a URDF joint such as the Panda's
+    elbow, -3.07 .. -0.07 rad, cannot start at 0)."""
+    if isinstance(arm, Arm):
+        return np.asarray(DEFAULT_Q0 if arm.n == 2 else np.zeros(arm.n), dtype=float)
+    lo, hi = joint_limits(arm)["position"]
+    with np.errstate(invalid="ignore"):
+        return np.where((lo <= 0) & (hi >= 0), 0.0, np.where(np.isfinite(lo) & np.isfinite(hi), 0.5 * (lo + hi),
+                                                             np.where(np.isfinite(lo), lo, hi)))
+
+
+def joint_limits(arm) -> dict:
+    """{"position": (lower, upper), "velocity": (-v, v), "effort": (-e, e)} per coordinate, +-inf where the
+    arm has no limit (a planar table has none; a URDF arm has the file's <limit> values)."""
+    n = arm.n
+    inf = np.full(n, np.inf)
+    if isinstance(arm, Arm):
+        return {k: (-inf, inf.copy()) for k in ("position", "velocity", "effort")}
+
+    def arr(vals, default):
+        return np.array([default if v is None else float(v) for v in vals], dtype=float)
+
+    vel, eff = arr(arm.velocity, np.inf), arr(arm.effort, np.inf)
+    # a URDF <limit velocity="0"> or effort="0" means "not given" in many files (e.g. fixed-like joints)
+    vel[vel <= 0], eff[eff <= 0] = np.inf, np.inf
+    return {"position": (arr(arm.lower, -np.inf), arr(arm.upper, np.inf)), "velocity": (-vel, vel),
+            "effort": (-eff, eff)}
+
+
+def joint_units(arm) -> tuple[str, str, str, str]:
+    """(position, velocity, acceleration, effort) units of the coordinates: rad or m; "" if they are mixed."""
+    kinds = {"prismatic" if t == "prismatic" else "revolute" for t in getattr(arm, "joint_types", ("revolute",))}
+    if kinds == {"revolute"}:
+        return "rad", "rad/s", "rad/s2", "N.m"
+    if kinds == {"prismatic"}:
+        return "m", "m/s", "m/s2", "N"
+    return "", "", "", ""
+
+
 def plant_model(arm, q0=None, qd0=None, substeps: int = 1, name: str = "plant") -> Model:
     """The arm as a Model: states q, qd; inputs tau, f; outputs q, qd, tau_f = J^T f, tau_bias = C qd + G, p_ee.
 
     tau_f and tau_bias let a master reconstruct the paper's lumped disturbance omega (eq. 19) and the
     network's approximation error from recorded signals.  Only tau_f depends on an input (f).
+    A URDF arm's position, velocity and effort limits become min/max of q0, qd0, tau and the outputs
+    q, qd (the plant does not model joint stops: they declare the range the model is meant for).
     """
     fns = arm_dynamics(arm)
     n, nf = fns.n, fns.force_dim
-    q0 = np.asarray(DEFAULT_Q0 if (q0 is None and n == 2) else (q0 if q0 is not None else np.zeros(n)), dtype=float)
-    qd0 = np.asarray(qd0 if qd0 is not None else np.zeros(n), dtype=float)
+    q0 = np.asarray(default_q0(arm) if q0 is None else q0, dtype=float).ravel()
+    qd0 = np.asarray(np.zeros(n) if qd0 is None else qd0, dtype=float).ravel()
     for fname, v in (("q0", q0), ("qd0", qd0)):
         if v.size != n or not np.all(np.isfinite(v)):
             raise ModelError(f"plant.{fname}", v.tolist(), f"needs {n} finite values")
+    lim = joint_limits(arm)
+    names = getattr(arm, "joints", None)
+    for fname, v, (lo, hi), what in (("q0", q0, lim["position"], "position"), ("qd0", qd0, lim["velocity"], "velocity")):
+        bad = np.nonzero((v < lo) | (v > hi))[0]
+        if bad.size:
+            i = int(bad[0])
+            joint = f" (joint {names[i]})" if names else ""
+            raise ModelError(f"plant.{fname}[{i + 1}]", float(v[i]), f"outside the {what} limits {lo[i]:g} .. {hi[i]:g}"
+                             f"{joint} of {getattr(arm, 'path', 'the arm')}")
     kind = "planar" if isinstance(arm, Arm) else "urdf"
+    up, uv, _, ue = joint_units(arm)
     m = Model(name, f"{n}-joint manipulator M(q) qdd + C(q, qd) qd + G(q) = tau - J(q)^T f, RK4 with {substeps} "
                     f"substep(s) per communication step", symbolics="MX", integrator="rk4", substeps=substeps)
     pa, scale = declare_arm_numbers(m, arm, "plant: ")
-    lim = getattr(arm, "limits", None)
-    q0s = m.parameter("q0", q0, unit="rad", description="initial joint angles q(0)")
-    qd0s = m.parameter("qd0", qd0, unit="rad/s", description="initial joint velocities qdot(0)")
-    tau = m.input("tau", 0.0, size=n, unit="N.m", description="joint torques",
-                  **(_bounds(lim, "effort") if lim else {}))
+    pos, vel, eff = lim["position"], lim["velocity"], lim["effort"]
+    word, force = ("angles", "torques") if up == "rad" else ("positions", "torques (forces)")
+    q0s = m.parameter("q0", q0, unit=up, **_mm(pos), description=f"initial joint {word} q(0)")
+    qd0s = m.parameter("qd0", qd0, unit=uv, **_mm(vel), description="initial joint velocities qdot(0)")
+    tau = m.input("tau", 0.0, size=n, unit=ue, **_mm(eff), description=f"joint {force}")
     f = m.input("f", 0.0, size=nf, unit="N", description="external force at the end effector in the base frame "
                                                         "(enters as -J^T f)")
-    q = m.state("q", q0s, unit="rad", description="joint angles", **(_bounds(lim, "position") if lim else {}))
-    qd = m.state("qd", qd0s, unit="rad/s", description="joint velocities", **(_bounds(lim, "velocity") if lim else {}))
+    q = m.state("q", q0s, unit=up, description=f"joint {word}")
+    qd = m.state("qd", qd0s, unit=uv, description="joint velocities")
     J = fns.jacobian(q, pa)
     if scale is None:
         qdd = fns.forward_dynamics(q, qd, tau, f, pa)
@@ -68,24 +120,26 @@ def plant_model(arm, q0=None, qd0=None, substeps: int = 1, name: str = "plant") 
         qdd = fns.mass_solve(q, tau - J.T @ f - bias, pa) / scale
     m.der(q, qd)
     m.der(qd, qdd)
-    m.output("q", q, unit="rad", description="joint angles")
-    m.output("qd", qd, unit="rad/s", description="joint velocities")
-    m.output("tau_f", J.T @ f, unit="N.m", description="joint torque of the end-effector force, J(q)^T f (enters as -J^T f)")
-    m.output("tau_bias", bias, unit="N.m", description="Coriolis, centripetal and gravity torque C(q, qd) qd + G(q)")
+    m.output("q", q, unit=up, **_mm(pos), description=f"joint {word}")
+    m.output("qd", qd, unit=uv, **_mm(vel), description="joint velocities")
+    m.output("tau_f", J.T @ f, unit=ue, description="joint torque of the end-effector force, J(q)^T f (enters as -J^T f)")
+    m.output("tau_bias", bias, unit=ue, description="Coriolis, centripetal and gravity torque C(q, qd) qd + G(q)")
     m.output("p_ee", fns.ee_position(q, pa), unit="m", description="end-effector position")
     m.options.update({"kind": "plant", "n": n, "arm": getattr(arm, "name", kind), "dynamics": kind})
+    if kind == "urdf":
+        m.options.update({"joints": list(arm.joints), "tip": arm.tip})
     m.data["arm_functions"] = fns
     return m
 
 
-def _bounds(lim, what: str) -> dict:
-    """min/max keywords from a URDF arm's limits (lower/upper per joint; None where absent)."""
-    lo, hi = lim.get(f"{what}_min"), lim.get(f"{what}_max")
+def _mm(bounds) -> dict:
+    """min/max keywords for a (lower, upper) pair; none where every bound is infinite (a planar table)."""
+    lo, hi = bounds
     out = {}
-    if lo is not None and all(v is not None for v in lo):
-        out["min"] = list(lo)
-    if hi is not None and all(v is not None for v in hi):
-        out["max"] = list(hi)
+    if np.any(np.isfinite(lo)):
+        out["min"] = lo
+    if np.any(np.isfinite(hi)):
+        out["max"] = hi
     return out
 
 

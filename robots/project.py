@@ -1,9 +1,18 @@
-"""robofmu.robots.project: the paper's FMUs (plant, proposed and comparison controller, trajectory and
-disturbance sources) in one call.
+"""robofmu.robots.project: the FMUs of one arm (plant, proposed and comparison controller, trajectory and
+disturbance sources) in one call: the paper's 2-link arm, any planar table, or a URDF arm.
 
-    build_all(out_dir, config_path=None)  -> {"plant": BuildResult, "controller_proposed": ..., ...}
+    build_all(out_dir, config_path=None, robot=None)  -> {"plant": BuildResult, "controller_proposed": ..., ...}
         writes out_dir/plant.fmu, controller_proposed.fmu, controller_comparison.fmu, trajectory.fmu,
-        disturbance.fmu and out_dir/build.json (guid, sizes, timings per FMU and the build configuration).
+        disturbance.fmu and out_dir/build.json (guid, sizes, timings per FMU, the build configuration, the
+        step analysis and the DefaultExperiment written into every FMU).
+        robot = {"urdf": "ARM.urdf", "joints": [...], "tip": "LINK"}: the [robot] table (robots/config.py),
+        over the configuration's (the CLI's --urdf/--joints/--tip).
+
+The DefaultExperiment (startTime, stopTime, tolerance, stepSize) is the same in every FMU of a build:
+the step is robots.stability.suggested_step of the Jacobi stability limit of the loops
+trajectory -> controller <-> plant <- disturbance of both controllers (smallest of the two),
+unless [experiment] step or step_size is given; a step above the limit is built but warned about
+(stderr and build.json "warnings").
     verify_all(out_dir, config_path=None) -> [VerifyReport, ...]
         rebuilds the Blocks from the configuration recorded in build.json (or from config_path) and runs
         verify_fmu on each FMU.
@@ -61,16 +70,32 @@ class ProjectError(RobofmuError):
 # configuration
 # --------------------------------------------------------------------------------------------
 
-def read_config(config_path: str | None) -> tuple[dict, BuildConfig]:
-    """(raw TOML table, checked BuildConfig); None gives the paper preset ({})."""
-    if config_path is None:
-        return {}, load_config(None)
-    cfg = load_config(config_path)  # raises ModelError for a missing file, bad TOML or any bad value
-    from .config import tomllib
+def read_config(config_path: str | None, robot: dict | None = None) -> tuple[dict, BuildConfig]:
+    """(raw TOML table, checked BuildConfig); None gives the paper preset ({}).  robot: a [robot] table
+    laid over the file's.  A relative [robot] urdf is resolved against the config file's folder (or the
+    working directory) and recorded absolute, so that build.json rebuilds the same arm."""
+    raw = {}
+    where = "config"
+    if config_path is not None:
+        load_config(config_path)  # raises ModelError for a missing file, bad TOML or any bad value
+        from .config import tomllib
 
-    with open(config_path, "rb") as fh:
-        raw = tomllib.load(fh)
-    _json_check(raw, str(config_path))
+        with open(config_path, "rb") as fh:
+            raw = tomllib.load(fh)
+        where = str(config_path)
+        _json_check(raw, where)
+    base_dir = os.path.dirname(os.path.abspath(config_path)) if config_path is not None else None
+    if robot is not None:
+        if not isinstance(robot, dict):
+            raise ModelError("robot", robot, "a table {urdf = ..., joints = [...], tip = ...}")
+        raw = dict(raw)
+        raw["robot"] = {**raw.get("robot", {}), **{k: v for k, v in robot.items() if v is not None}}
+        if robot.get("urdf") is not None:
+            base_dir = None  # a command-line path is relative to the working directory
+        where = f"{where} + --urdf" if config_path is not None else "--urdf"
+    cfg = config_from_dict(raw, where=where, base_dir=base_dir)
+    if "robot" in raw:
+        raw = {**raw, "robot": {**raw["robot"], "urdf": cfg.arm.path}}
     return raw, cfg
 
 
@@ -94,11 +119,11 @@ def blocks_from_config(raw: dict, where: str = "config") -> dict:
 # build
 # --------------------------------------------------------------------------------------------
 
-def _build_worker(raw: dict, stem: str, fmu_path: str, step_size: float, cc_jobs: int, extra_cflags):
+def _build_worker(raw: dict, stem: str, fmu_path: str, experiment: dict, cc_jobs: int, extra_cflags, fmi_version=2):
     """_build_one in a worker process: robofmu errors come back as data (their constructors do not
     unpickle), and are raised again in the parent by _unwrap."""
     try:
-        return "ok", _build_one(raw, stem, fmu_path, step_size, cc_jobs, extra_cflags)
+        return "ok", _build_one(raw, stem, fmu_path, experiment, cc_jobs, extra_cflags, fmi_version)
     except FmuBuildError as e:
         return "FmuBuildError", (str(e).split("\n--- compiler output ---")[0], e.stderr, e.command)
     except RobofmuError as e:
@@ -114,13 +139,13 @@ def _unwrap(stem: str, out):
     raise ProjectError(f"building {stem}: {val[0]}")
 
 
-def _build_one(raw: dict, stem: str, fmu_path: str, step_size: float, cc_jobs: int, extra_cflags):
+def _build_one(raw: dict, stem: str, fmu_path: str, experiment: dict, cc_jobs: int, extra_cflags, fmi_version=2):
     t0 = time.perf_counter()
     cfg = config_from_dict(raw)
     block = make_block(cfg, stem)
     t1 = time.perf_counter()
-    res = build_fmu(block, fmu_path, model_identifier=stem, step_size=step_size, jobs=cc_jobs,
-                    extra_cflags=extra_cflags)
+    kw = {"fmi_version": fmi_version} if fmi_version != 2 else {}
+    res = build_fmu(block, fmu_path, model_identifier=stem, jobs=cc_jobs, extra_cflags=extra_cflags, **experiment, **kw)
     res.timings["block_seconds"] = t1 - t0
     res.timings["wall_seconds"] = time.perf_counter() - t0
     res.timings["kind"] = block.options.get("kind")
@@ -158,25 +183,49 @@ def _write_json_atomic(path: str, data: dict) -> None:
         raise
 
 
-def build_all(out_dir: str, config_path: str | None = None, step_size: float = 1e-3, jobs: int = 2,
-              extra_cflags: list[str] | None = None) -> dict[str, BuildResult]:
-    """Build plant.fmu, controller_proposed.fmu, controller_comparison.fmu and build.json in out_dir.
+def build_all(out_dir: str, config_path: str | None = None, step_size: float | None = None, jobs: int = 2,
+              extra_cflags: list[str] | None = None, fmi_version: int = 2, robot: dict | None = None,
+              warn=None) -> dict[str, BuildResult]:
+    """Build plant.fmu, controller_proposed.fmu, controller_comparison.fmu, the two sources and build.json in out_dir.
 
-    config_path: TOML build configuration (codegen/config.py format); None = the paper preset.
+    config_path: TOML build configuration (robots/config.py format); None = the paper preset.
+    robot: a [robot] table (urdf, joints, tip, ...) laid over the configuration's: the arm of a URDF file.
+    step_size: the DefaultExperiment step; None = [experiment] step, else the suggested step of the
+    loops' Jacobi stability limit (robots/stability.py).  A step above the limit is warned about.
     jobs: number of FMUs built at the same time (worker processes, one gcc job each); 1 = one after
     the other in this process (two gcc jobs each).
     extra_cflags: appended to every compile after PAPER_CFLAGS (-O3); the tests pass ["-Werror"].
+    warn: called with each warning text (default: printed to stderr as "robofmu build: warning: ...").
     Returns {"plant": BuildResult, "controller_proposed": ..., "controller_comparison": ...}.
     Raises ModelError (bad configuration: before anything is written), FmuBuildError (compiler) or
     ProjectError; an old build.json is removed first, so a failed build leaves none.
     """
+    from .stability import build_report
+
     t0 = time.perf_counter()
-    if not (isinstance(step_size, (int, float)) and step_size > 0 and step_size == step_size and step_size < float("inf")):
+    if step_size is not None and not (isinstance(step_size, (int, float)) and step_size > 0 and step_size == step_size
+                                      and step_size < float("inf")):
         raise ModelError("step_size", step_size, "must be a finite number > 0")
-    raw, cfg = read_config(config_path)
+    if fmi_version not in (2, 3):
+        raise ModelError("fmi_version", fmi_version, "robofmu builds FMI 2.0 (2) or FMI 3.0 (3) FMUs")
+    raw, cfg = read_config(config_path, robot)
     cflags = PAPER_CFLAGS + list(extra_cflags or [])
     for stem in FMUS:  # every Block is built (and checked) before any C is generated
         make_block(cfg, stem)
+    t_stab = time.perf_counter()
+    where = str(config_path) if config_path is not None else ("--urdf" if robot else "config")
+    report = build_report(raw, where=where)
+    experiment = dict(report["default_experiment"])
+    if step_size is not None:
+        experiment["step_size"] = float(step_size)
+        if step_size > report["jacobi_limit_s"]:
+            report["warnings"] = [f"step = {step_size:g} s exceeds the Jacobi stability limit "
+                                  f"{report['jacobi_limit_s']:.3g} s of the loops (linearized at the start state and "
+                                  f"on the desired trajectory); suggested step {report['suggested_step_s']:g} s"]
+    stab_seconds = time.perf_counter() - t_stab
+    warn = warn or (lambda s: print(f"robofmu build: warning: {s}", file=sys.stderr))
+    for w in report["warnings"]:
+        warn(w)
     out_dir = os.path.abspath(out_dir)
     os.makedirs(out_dir, exist_ok=True)
     paths = {stem: os.path.join(out_dir, stem + ".fmu") for stem in FMUS}
@@ -187,11 +236,11 @@ def build_all(out_dir: str, config_path: str | None = None, step_size: float = 1
     results: dict[str, BuildResult] = {}
     if jobs == 1:
         for stem in FMUS:
-            results[stem] = _build_one(raw, stem, paths[stem], step_size, 2, cflags)
+            results[stem] = _build_one(raw, stem, paths[stem], experiment, 2, cflags, fmi_version)
     else:
         ctx = mp.get_context("fork") if sys.platform.startswith("linux") else mp.get_context("spawn")
         with ProcessPoolExecutor(max_workers=min(jobs, len(FMUS)), mp_context=ctx) as ex:
-            futs = {stem: ex.submit(_build_worker, raw, stem, paths[stem], step_size, 1, cflags)
+            futs = {stem: ex.submit(_build_worker, raw, stem, paths[stem], experiment, 1, cflags, fmi_version)
                     for stem in FMUS}
             for stem, fut in futs.items():
                 results[stem] = _unwrap(stem, fut.result())
@@ -204,7 +253,13 @@ def build_all(out_dir: str, config_path: str | None = None, step_size: float = 1
         "config_path": None if config_path is None else os.path.abspath(str(config_path)),
         "config": raw,
         "config_sha256": hashlib.sha256(json.dumps(raw, sort_keys=True).encode()).hexdigest(),
-        "step_size": step_size,
+        "step_size": experiment["step_size"],
+        "default_experiment": experiment,
+        "stability": {"kinds": report["kinds"], "jacobi_limit_s": report["jacobi_limit_s"],
+                      "suggested_step_s": report["suggested_step_s"], "seconds": stab_seconds},
+        "warnings": report["warnings"],
+        "arm": _arm_json(cfg),
+        "fmi_version": fmi_version,
         "build_seconds": wall,
         "jobs": jobs,
         "tools": {"python": platform.python_version(), "casadi": casadi.__version__, "cc": _gcc_version(),
@@ -213,6 +268,14 @@ def build_all(out_dir: str, config_path: str | None = None, step_size: float = 1
     }
     _write_json_atomic(record, data)
     return results
+
+
+def _arm_json(cfg: BuildConfig) -> dict:
+    arm = cfg.arm
+    if hasattr(arm, "joints"):
+        return {"urdf": arm.path, "name": arm.name, "n": arm.n, "joints": list(arm.joints), "tip": arm.tip,
+                "base": arm.base, "locked": list(arm.locked), "gravity": list(arm.gravity)}
+    return {"name": getattr(arm, "name", "arm"), "n": arm.n, "planar": True}
 
 
 def _result_json(r: BuildResult, out_dir: str) -> dict:
@@ -269,9 +332,9 @@ def verify_all(out_dir: str, config_path: str | None = None, n_random: int = 5, 
                duration: float = 2.0, h: float | None = None, **kw) -> list[VerifyReport]:
     """verify_fmu for each FMU in out_dir against Blocks rebuilt from build.json's configuration.
 
-    config_path: use this TOML file instead of the recorded configuration.  h: defaults to the
-    recorded step size.  A GUID different from build.json's, or a missing FMU, is reported as a
-    failure of that FMU.  Extra keywords go to verify_fmu.
+    config_path: use this TOML file instead of the recorded configuration.  h: the verification step
+    (default 1 ms, whatever the DefaultExperiment says).  A GUID different from build.json's, or a
+    missing FMU, is reported as a failure of that FMU.  Extra keywords go to verify_fmu.
     """
     from fmpy import read_model_description
 
@@ -283,7 +346,7 @@ def verify_all(out_dir: str, config_path: str | None = None, n_random: int = 5, 
     else:
         raw, where = data.get("config", {}), f"{os.path.join(out_dir, BUILD_JSON)}: config"
     blocks = blocks_from_config(raw, where=where)
-    step = float(h if h is not None else data.get("step_size", 1e-3))
+    step = float(h if h is not None else 1e-3)  # the code is verified at any step; 1 ms keeps it quick
     reports = []
     for stem, entry in data["fmus"].items():
         if stem not in blocks:
@@ -322,11 +385,13 @@ def verify_all(out_dir: str, config_path: str | None = None, n_random: int = 5, 
 # CLI helpers (robofmu build / robofmu verify)
 # --------------------------------------------------------------------------------------------
 
-def cli_build(out_dir: str, config_path: str | None = None, jobs: int = 2, step_size: float = 1e-3) -> int:
-    """`robofmu build --out DIR [--config FILE]`: build, print a summary; 0 on success, 1 on a robofmu error."""
+def cli_build(out_dir: str, config_path: str | None = None, jobs: int = 2, step_size: float | None = None,
+              robot: dict | None = None) -> int:
+    """`robofmu build --out DIR [--config FILE] [--urdf F --joints a,b --tip L]`: build, print a summary; 0 on
+    success, 1 on a robofmu error."""
     t0 = time.perf_counter()
     try:
-        results = build_all(out_dir, config_path, step_size=step_size, jobs=jobs)
+        results = build_all(out_dir, config_path, step_size=step_size, jobs=jobs, robot=robot)
     except RobofmuError as e:
         print(f"robofmu build: error: {e}", file=sys.stderr)
         return 1

@@ -1,0 +1,468 @@
+"""Real robots: URDF arms as plant and controller FMUs, their limits, derived gains, the step analysis.
+
+References: Pinocchio (pip package "pin") for tau_bias and the motion of plant.fmu, at random states
+of robofmu's example arm and of third-party URDF files (example-robot-data, when installed); closed
+forms for the stability limits of the three orderings; the monolithic CVODES reference for the
+paper FMUs' DefaultExperiment; measured bounds (with their reason) for the 6-joint scenario.
+"""
+import os
+import site
+import zlib
+
+import numpy as np
+import pytest
+
+from robofmu.codegen.errors import ModelError
+from robofmu.codegen.model import Model
+from robofmu.robots import stability as S
+from robofmu.robots.config import config_from_dict
+from robofmu.robots.controllers import derived_defaults
+from robofmu.robots.urdf import example_urdf
+
+try:
+    import pinocchio as pin
+except ImportError:  # pragma: no cover
+    pin = None
+needs_pinocchio = pytest.mark.skipif(pin is None, reason="pinocchio (pip install pin) is not installed")
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+
+
+def _rng(*key):
+    return np.random.default_rng(zlib.crc32(repr(key).encode()))
+
+
+def _erd(rel: str) -> str | None:
+    """A file of the example-robot-data package (third-party URDFs, BSD-3), or None when not installed."""
+    for sp in site.getsitepackages():
+        p = os.path.join(sp, "cmeel.prefix", "share", "example-robot-data", "robots", rel)
+        if os.path.isfile(p):
+            return p
+    return None
+
+
+# name -> (path, load_urdf keywords); third-party files are skipped where the package is missing
+ARMS = {
+    "ur5_like": (str(example_urdf("ur5_like")), {}),
+    "xarm7": (_erd("xarm_description/urdf/xarm7.urdf"), {}),  # UFactory xArm 7
+    "z1": (_erd("z1_description/urdf/z1.urdf"), {"joints": [f"joint{i}" for i in range(1, 7)], "tip": "link06"}),
+}
+
+
+def _arm_or_skip(name):
+    path, kw = ARMS[name]
+    if path is None:
+        pytest.skip("example-robot-data (pip install example-robot-data) is not installed")
+    return path, kw
+
+
+@pytest.fixture(scope="module")
+def plant_fmus(tmp_path_factory):
+    """{name: (UrdfArm, plant.fmu path)}, built on first use."""
+    from robofmu.fmu.build import build_fmu
+
+    root = tmp_path_factory.mktemp("urdf_plants")
+    built = {}
+
+    def get(name):
+        if name not in built:
+            path, kw = _arm_or_skip(name)
+            cfg = config_from_dict({"robot": {"urdf": path, **kw}}, where="test")
+            fmu = str(root / f"{name}.fmu")
+            build_fmu(cfg.plant_block(), fmu, model_identifier="plant", jobs=2)
+            built[name] = (cfg.arm, fmu)
+        return built[name]
+
+    return get
+
+
+class _Fmu:
+    """plant.fmu through fmpy's FMI 2.0 CS interface, re-initialised per start state."""
+
+    def __init__(self, path):
+        from fmpy import extract, read_model_description
+        from fmpy.fmi2 import FMU2Slave
+
+        self.md = read_model_description(path)
+        self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
+        self.var = {v.name: v for v in self.md.modelVariables}
+        self.fmu = FMU2Slave(guid=self.md.guid, unzipDirectory=extract(path),
+                             modelIdentifier=self.md.coSimulation.modelIdentifier, instanceName="plant")
+        self.fmu.instantiate()
+
+    def refs(self, name, n):
+        return [self.vr[f"{name}[{i + 1}]"] for i in range(n)]
+
+    def start(self, q0, qd0, tau=None):
+        f, n = self.fmu, len(q0)
+        f.reset()
+        f.setupExperiment(startTime=0.0)
+        f.setReal(self.refs("q0", n), list(q0))
+        f.setReal(self.refs("qd0", n), list(qd0))
+        if tau is not None:
+            f.setReal(self.refs("tau", n), list(tau))
+        f.enterInitializationMode()
+        f.exitInitializationMode()
+
+    def get(self, name, n):
+        return np.array(self.fmu.getReal(self.refs(name, n)))
+
+
+def _pin_arm(arm, path):
+    from test_urdf import PinArm  # the same URDF in Pinocchio, coordinates in the arm's order
+
+    return PinArm(arm, path)
+
+
+def _random_states(arm, k, rng, speed=2.0):
+    lo = np.array([-np.pi if v is None else max(v, -np.pi) for v in arm.lower])
+    hi = np.array([np.pi if v is None else min(v, np.pi) for v in arm.upper])
+    vmax = np.array([speed if not v else min(v, speed) for v in arm.velocity])
+    return [(rng.uniform(lo, hi), rng.uniform(-vmax, vmax)) for _ in range(k)]
+
+
+# --------------------------------------------------------------------------------------------
+# plant.fmu of URDF arms against Pinocchio
+
+
+@needs_pinocchio
+@pytest.mark.parametrize("name", list(ARMS))
+def test_plant_fmu_tau_bias_is_pinocchio_nonlinear_effects(name, plant_fmus):
+    """tau_bias = C(q, qd) qd + G(q) from the FMU equals pinocchio.nonLinearEffects to 1e-9 (relative to the
+    largest entry) at 20 random states inside the file's limits; the tip position equals Pinocchio's."""
+    arm, fmu_path = plant_fmus(name)
+    ref = _pin_arm(arm, ARMS[name][0])
+    f = _Fmu(fmu_path)
+    worst = 0.0
+    for q, qd in _random_states(arm, 20, _rng("nle", name)):
+        f.start(q, qd)
+        got, want = f.get("tau_bias", arm.n), ref.nle(q, qd)
+        err = float(np.max(np.abs(got - want)) / max(np.max(np.abs(want)), 1e-300))
+        worst = max(worst, err)
+        assert err < 1e-9, (name, err, got, want)
+        p_ref, _ = ref.tip(q)
+        assert np.max(np.abs(f.get("p_ee", 3) - p_ref)) < 1e-12
+        assert np.max(np.abs(f.get("q", arm.n) - q)) == 0.0
+    print(name, f"tau_bias vs nonLinearEffects: worst relative difference {worst:.1e}")
+
+
+@needs_pinocchio
+@pytest.mark.parametrize("name", list(ARMS))
+def test_plant_fmu_motion_under_constant_torque_is_pinocchio_aba(name, plant_fmus):
+    """0.5 s from a random state under a constant torque: plant.fmu (its own RK4, h = 1 ms communication
+    steps) against pinocchio.aba integrated by RK4 at h = 0.05 ms; q within 1e-6 rad (the FMU's RK4 error
+    at 1 ms dominates; measured values are printed)."""
+    arm, fmu_path = plant_fmus(name)
+    ref = _pin_arm(arm, ARMS[name][0])
+    rng = _rng("motion", name)
+    (q0, qd0), = _random_states(arm, 1, rng, speed=0.5)
+    # hold against gravity, plus a push of about 2 rad/s^2 per joint (the wrists have 1e-4 kg m^2: a push in
+    # units of their effort limit would spin them at thousands of rad/s)
+    tau = ref.gravity(q0) + ref.mass_matrix(q0) @ rng.uniform(-2.0, 2.0, arm.n)
+    f = _Fmu(fmu_path)
+    f.start(q0, qd0, tau)
+    h = 1e-3
+    for k in range(500):
+        f.fmu.doStep(currentCommunicationPoint=k * h, communicationStepSize=h)
+    q_fmu, qd_fmu = f.get("q", arm.n), f.get("qd", arm.n)
+    x = np.concatenate([q0, qd0])
+    n, hf = arm.n, 5e-5
+
+    def rhs(x):
+        return np.concatenate([x[n:], ref.aba(x[:n], x[n:], tau)])
+
+    for _ in range(int(round(0.5 / hf))):
+        k1 = rhs(x)
+        k2 = rhs(x + 0.5 * hf * k1)
+        k3 = rhs(x + 0.5 * hf * k2)
+        k4 = rhs(x + hf * k3)
+        x = x + hf / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    dq, dqd = np.max(np.abs(q_fmu - x[:n])), np.max(np.abs(qd_fmu - x[n:]))
+    moved = np.max(np.abs(x[:n] - q0))
+    print(name, f"after 0.5 s: |q - q_pin| {dq:.1e} rad, |qd - qd_pin| {dqd:.1e} rad/s, motion {moved:.2f} rad")
+    assert moved > 0.05  # it does move
+    assert dq < 1e-6 and dqd < 1e-5
+
+
+def test_urdf_limits_become_fmu_min_max(plant_fmus):
+    arm, fmu_path = plant_fmus("ur5_like")
+    from fmpy import read_model_description
+
+    var = {v.name: v for v in read_model_description(fmu_path).modelVariables}
+    for i in range(arm.n):
+        k = f"[{i + 1}]"
+        assert float(var["q0" + k].min) == arm.lower[i] and float(var["q0" + k].max) == arm.upper[i]
+        assert float(var["q" + k].min) == arm.lower[i] and float(var["q" + k].max) == arm.upper[i]
+        assert float(var["tau" + k].min) == -arm.effort[i] and float(var["tau" + k].max) == arm.effort[i]
+        assert float(var["qd0" + k].max) == arm.velocity[i] and float(var["qd" + k].min) == -arm.velocity[i]
+        assert var["tau" + k].unit == "N.m" and var["q" + k].unit == "rad"
+    # the paper plant keeps its unbounded variables
+    blk = config_from_dict({}).plant_block()
+    assert all(s.min is None and s.max is None for s in blk.inputs + blk.parameters if s.name in ("tau", "q0", "qd0"))
+
+
+# --------------------------------------------------------------------------------------------
+# [build.robot]: bad input is named before any code is generated
+
+
+def _good_urdf(tmp_path):
+    from test_urdf import _good
+
+    p = tmp_path / "arm3.urdf"
+    p.write_text(f'<robot name="t">{_good()}</robot>')
+    return p
+
+
+BAD_ROBOT = [
+    ("missing urdf key", {"joints": ["j1"]}, ["robot.urdf = None", "required"]),
+    ("no such file", {"urdf": "nowhere/arm.urdf"}, ["robot.urdf = 'nowhere/arm.urdf'", "no such file"]),
+    ("unknown key", {"urdf": "@good", "tips": "tool"}, ["robot.tips = 'tool'", "unknown key"]),
+    ("joints not a list", {"urdf": "@good", "joints": "j1,j2"}, ["robot.joints = 'j1,j2'", "list of joint names"]),
+    ("joint not in file", {"urdf": "@good", "joints": ["j1", "elbow"]}, ["@good", "elbow.joint = 'elbow'", "no such joint"]),
+    ("tip not a link", {"urdf": "@good", "tip": "gripper"}, ["@good", "tip = 'gripper'", "no <link>"]),
+    ("bad gravity", {"urdf": "@good", "gravity": [0, -9.81]}, ["robot.gravity = [0, -9.81]", "3 finite numbers"]),
+    ("not a URDF", {"urdf": "@bad_xml"}, ["@bad_xml", "not well-formed XML"]),
+    ("both arm and robot", {"urdf": "@good", "_arm": True}, ["robot", "either [arm]"]),
+    ("q0 outside the limits", {"urdf": "@good", "_plant": {"q0": [0.0, 2.0, 0.0]}},
+     ["plant.q0[2] = 2.0", "outside the position limits", "j2"]),
+    ("bandwidth not positive", {"urdf": "@good", "_controller": {"bandwidth": -5}}, ["controller.bandwidth = -5", "> 0"]),
+]
+
+
+@pytest.mark.parametrize("case, robot, expect", BAD_ROBOT, ids=[b[0] for b in BAD_ROBOT])
+def test_bad_robot_table_is_rejected_naming_file_key_and_value(case, robot, expect, tmp_path):
+    good = _good_urdf(tmp_path)
+    bad_xml = tmp_path / "broken.urdf"
+    bad_xml.write_text("<robot name='x'><link name='a'></robot>")
+    subs = {"@good": str(good), "@bad_xml": str(bad_xml)}
+    robot = {k: (subs.get(v, v) if isinstance(v, str) else v) for k, v in robot.items()}
+    d = {"robot": {k: v for k, v in robot.items() if not k.startswith("_")}}
+    if robot.get("_arm"):
+        d["arm"] = {"preset": "paper_2link"}
+    if "_plant" in robot:
+        d["plant"] = robot["_plant"]
+    if "_controller" in robot:
+        d["controller"] = robot["_controller"]
+    with pytest.raises(ModelError) as e:
+        config_from_dict(d, where="build", base_dir=str(tmp_path))
+    msg = str(e.value)
+    assert msg.startswith("build: "), msg
+    for s in expect:
+        assert subs.get(s, s) in msg, (s, msg)
+
+
+def test_scenario_with_bad_robot_names_the_scenario_file(tmp_path):
+    from robofmu.cosim.scenario import ScenarioError, parse_scenario
+
+    sc = tmp_path / "arm.toml"
+    sc.write_text('[scenario]\nstop_time = 1.0\nstep = 1e-3\n[build.robot]\nurdf = "ur5_like"\njoints = ["elbow"]\n'
+                  '[instances.plant]\nmodel = "plant"\n')
+    with pytest.raises(ScenarioError) as e:
+        parse_scenario(str(sc))
+    msg = str(e.value)
+    assert str(sc) in msg and "elbow" in msg and "no such joint" in msg, msg
+
+
+def test_robot_by_example_name_and_by_relative_path(tmp_path):
+    a = config_from_dict({"robot": {"urdf": "ur5_like"}}).arm
+    assert a.path == str(example_urdf("ur5_like")) and a.n == 6
+    p = _good_urdf(tmp_path)
+    b = config_from_dict({"robot": {"urdf": p.name, "joints": ["j2", "j3"]}}, base_dir=str(tmp_path)).arm
+    assert b.joints == ("j2", "j3") and b.locked == ("j1",) and b.path == str(p)
+
+
+# --------------------------------------------------------------------------------------------
+# derived per-joint defaults
+
+
+def test_derived_gains_put_the_fastest_rate_at_the_target_bandwidth():
+    """K2 M(q0)^-1 and diag(L0) M(q0)^-1 have their fastest eigenvalue at the targets; the paper arm keeps
+    the published gains exactly."""
+    for name, bw, obw in (("ur5_like", 100.0, 100.0), ("panda_like", 60.0, 150.0), ("planar_3link", 100.0, 40.0)):
+        cfg = config_from_dict({"robot": {"urdf": name}, "controller": {"bandwidth": bw, "observer_bandwidth": obw}})
+        c = cfg.controller_cfg("proposed")
+        fn = cfg.arm.functions()
+        Minv = np.linalg.inv(np.asarray(fn.mass_matrix(cfg.q0(), np.zeros(0))))
+        for gain, target in ((c.K2, bw), (c.observer_gain, obw)):
+            ev = np.linalg.eigvals(np.diag(gain) @ Minv)
+            assert abs(np.max(ev.real) - target) < 1e-9 * target, (name, ev)
+            assert np.all(ev.real > 0)
+        assert c.K1 == (30.0,) * cfg.arm.n and c.Ks == (5.0,) * cfg.arm.n
+        g, s = np.array(c.gamma), np.array(c.sigma)
+        assert np.allclose(g * s, 0.02)  # the paper's leakage rate gamma sigma = 0.1 * 0.2
+        assert np.allclose(g / np.array(c.K2), 0.1 / 30)  # the paper's adaptation rate per unit of K2 (N = 256)
+        assert c.network == {"layout": "random", "nodes": 256, "seed": 0}
+    paper = config_from_dict({})
+    for kind in ("proposed", "comparison"):
+        c = paper.controller_cfg(kind)
+        assert (c.K1, c.K2, c.Ks, c.gamma, c.sigma, c.observer_gain, c.f_bar, c.boundary_layer, c.network) == \
+               ((30.0, 30.0), (30.0, 30.0), (5.0, 5.0), (0.1, 0.1), (0.2, 0.2), (100.0, 10.0), (2.0, 2.5), 0.01, None)
+
+
+def test_f_bar_follows_the_disturbance_and_overrides_win():
+    cfg = config_from_dict({"robot": {"urdf": "ur5_like"}, "disturbance": {"bias": [0, 0, -9.81], "amplitude": [5, 0, 2]},
+                            "controller": {"K2": 50.0, "comparison": {"f_bar": [1, 1, 1]}}})
+    p, c = cfg.controller_cfg("proposed"), cfg.controller_cfg("comparison")
+    assert p.f_bar == (5.0, 0.0, 11.81) and c.f_bar == (1.0, 1.0, 1.0)
+    assert p.K2 == (50.0,) * 6 and c.K2 == (50.0,) * 6
+    d = derived_defaults(cfg.arm, f_bound=(5.0, 0.0, 11.81))
+    J = np.asarray(cfg.arm.functions().jacobian(cfg.q0(), np.zeros(0)))
+    assert d["boundary_layer"] == pytest.approx(np.maximum(0.01, np.abs(J).T @ [5, 0, 11.81] / np.array(d["K2"])))
+    blk = cfg.controller_block("comparison")  # one boundary layer per joint, 0.01 rad/s where the slope allows
+    assert blk.parameters[[s.name for s in blk.parameters].index("boundary_layer")].size == 6
+
+
+def test_default_trajectory_holds_the_start_pose():
+    cfg = config_from_dict({"robot": {"urdf": "panda_like"}})
+    q0 = cfg.q0()
+    assert q0[3] == pytest.approx(0.5 * (-3.0718 - 0.0698))  # the elbow's range excludes 0: its middle
+    assert cfg.trajectory.bias == tuple(q0) and not any(cfg.trajectory.amplitude)
+
+
+# --------------------------------------------------------------------------------------------
+# the step analysis: closed forms
+
+
+def _toy(k: float):
+    """x' = u (plant, RK4 with u held) and u = -k x (a feedthrough gain): limits 2/k (gauss-seidel: RK4 of
+    x' = const is x + h u, so x_k+1 = (1 - k h) x_k), 1/k (jacobi: x_k+1 = x_k - k h x_k-1, roots on the
+    unit circle at k h = 1) and 2/k (predictor-corrector: x_k+1 = (1 - k h + (k h)^2 / 2) x_k)."""
+    from robofmu.codegen.compose import compose
+
+    p = Model("integrator")
+    u = p.input("u", 0.0)
+    x = p.state("x", 1.0)
+    p.der(x, u)
+    p.output("y", x)
+    c = Model("gain")
+    kk = c.parameter("k", k)
+    e = c.input("e", 0.0)
+    c.output("u", -kk * e)
+    comp = compose({"plant": p.compile(), "ctrl": c.compile()}, [("plant.y", "ctrl.e"), ("ctrl.u", "plant.u")])
+    return comp
+
+
+@pytest.mark.parametrize("ordering, factor", [("gauss-seidel", 2.0), ("jacobi", 1.0), ("gauss-seidel-pc", 2.0)])
+def test_stability_limit_of_each_ordering_matches_its_closed_form(ordering, factor):
+    k = 250.0
+    comp = _toy(k)
+    rho = S.SpectralRadius(S.step_map(comp, ordering), comp.p0())
+    h = S.largest_stable_step(rho, 1e-4, tol=1e-4)
+    assert h == pytest.approx(factor / k, rel=2e-4), (ordering, h)
+    assert not rho.stable(1.01 * factor / k) and rho.stable(0.99 * factor / k)
+
+
+def test_weight_group_reduction_keeps_every_eigenvalue():
+    """reduced_eigenvalues against numpy's eigvals of the whole Jacobi map of the paper's proposed loop."""
+    from robofmu.robots.reference import paper_loop
+
+    cl = paper_loop(config_from_dict({}), "proposed")
+    smap = S.step_map(cl.comp, "jacobi")
+    rho = S.SpectralRadius(smap, cl.P)
+    J = np.asarray(smap.jac(0.0, 2e-4, rho.Z0, cl.P))
+    full = np.linalg.eigvals(J)
+    red = np.concatenate(rho.eigenvalues(2e-4))
+    assert full.size == red.size
+    assert abs(np.max(np.abs(full)) - np.max(np.abs(red))) < 1e-12
+    # every eigenvalue of the full matrix has a partner in the reduced set
+    assert max(np.min(np.abs(red - z)) for z in full) < 1e-7
+
+
+def test_check_step_warns_naming_scenario_instances_and_numbers(tmp_path):
+    """The paper graph at h = 0.5 ms under jacobi (its limit: 0.18 ms for the comparison loop, 0.33 ms for
+    the proposed one) warns for both loops; at 0.1 ms it does not."""
+    from robofmu.cosim.scenario import parse_scenario
+
+    sc = parse_scenario(os.path.join(ROOT, "scenarios", "paper.toml"))
+    sc.ordering, sc.step = "jacobi", 5e-4
+    w = S.check_step(sc, {})
+    assert len(w) == 2, w
+    assert all(str(sc.path) in s and "jacobi stability limit" in s and "0.0005" in s for s in w)
+    assert any("plant_proposed <-> proposed" in s for s in w) and any("plant_comparison <-> comparison" in s for s in w)
+    sc.step = 1e-4
+    assert S.check_step(sc, {}) == []
+
+
+# --------------------------------------------------------------------------------------------
+# DefaultExperiment of the paper FMUs: stable and accurate under a plain Jacobi master
+
+
+def test_paper_default_experiment_tracks_like_the_reference_under_jacobi(paper_runs, tmp_path):
+    """The paper build's suggested step (0.6 x its Jacobi limit of 0.18 ms, rounded down: 100 us) with
+    robofmu's Jacobi master (held inputs, one step of delay, as libcosim): max |z1| over [30, 40] s within
+    2x of the monolithic CVODES reference for both controllers (measured: equal to 4 digits)."""
+    from robofmu.cosim.scenario import parse_scenario, run
+    from robofmu.robots.reference import summary_metrics
+
+    rep = S.build_report({})
+    de = rep["default_experiment"]
+    assert de == {"start_time": 0.0, "stop_time": 40.0, "tolerance": 1e-6, "step_size": 1e-4}
+    assert 1.7e-4 < rep["jacobi_limit_s"] < 1.9e-4
+    sc = parse_scenario(os.path.join(ROOT, "scenarios", "paper.toml"))
+    r = run(sc, None, progress=False, quiet=True, plots=False,
+            overrides={"ordering": "jacobi", "step": de["step_size"], "output_interval": 1e-3})
+    assert r.complete
+    t = r.result.time
+    for kind in ("proposed", "comparison"):
+        z1 = r.result.get(kind, "z1")
+        got = np.max(np.abs(z1[t >= 30 - 1e-9]), axis=0)
+        ref = np.array(summary_metrics(paper_runs[kind][2])["max_abs_z1_ss"])
+        assert np.all(got < 2 * ref) and np.all(got > 0.5 * ref), (kind, got, ref)
+    from fmpy import read_model_description
+
+    md = read_model_description(r.fmus["plant_proposed"])
+    assert float(md.defaultExperiment.stepSize) == 1e-4 and float(md.defaultExperiment.stopTime) == 40.0
+    assert float(md.defaultExperiment.tolerance) == 1e-6 and float(md.defaultExperiment.startTime) == 0.0
+
+
+# --------------------------------------------------------------------------------------------
+# the 6-joint scenario: default gains, suggested step, both controllers
+
+
+def test_ur5_scenario_tracks_with_default_gains_at_the_suggested_step(tmp_path):
+    """scenarios/ur5.toml (10 s, jacobi at the build's suggested 1 ms, gains derived from the arm's inertia).
+
+    Bounds from the measured run (docs/robot.md): the proposed controller's max |z1| over [7.5, 10] s is
+    at most 4.0e-4 rad (the wrist joint 4, whose derived K2 is the smallest); bound 1e-3.  The comparison
+    controller, without integral surface and observer, leaves 1e-3 .. 0.16 rad; it must stay bounded
+    (< 0.3 rad) and be at least 10x worse on every joint (measured 42x .. 1280x)."""
+    from robofmu.cosim.scenario import parse_scenario, run
+
+    path = os.path.join(ROOT, "scenarios", "ur5.toml")
+    sc = parse_scenario(path)
+    rep = S.build_report(sc.instances["plant_proposed"].build)
+    assert sc.step == rep["suggested_step_s"] == 1e-3
+    assert S.check_step(sc, {}) == []
+    r = run(sc, str(tmp_path / "ur5"), progress=False, quiet=True, plots=False)
+    assert r.complete, r.result.message
+    m = {c: np.array(r.summary["controllers"][c]["metrics"]["max_abs_z1_ss"]) for c in ("proposed", "comparison")}
+    print("max |z1| [7.5, 10] s:", {k: v.tolist() for k, v in m.items()})
+    assert np.all(m["proposed"] < 1e-3), m
+    assert np.all(m["comparison"] < 0.3), m
+    assert np.all(m["comparison"] > 10 * m["proposed"]), m
+
+
+def test_build_all_of_a_urdf_arm_records_the_step_and_warns(tmp_path):
+    """build_all(robot=...) builds the five FMUs of a URDF arm with the DefaultExperiment in each, records the
+    analysis in build.json, warns (callback) about a step above the Jacobi limit, and rejects a bad robot
+    table before anything is written."""
+    import json
+
+    from fmpy import read_model_description
+
+    from robofmu.robots.project import build_all
+
+    warned = []
+    out = tmp_path / "planar3"
+    res = build_all(str(out), robot={"urdf": "planar_3link"}, step_size=5e-3, warn=warned.append)
+    data = json.loads((out / "build.json").read_text())
+    limit = data["stability"]["jacobi_limit_s"]
+    assert 3.0e-3 < limit < 3.5e-3 and data["stability"]["suggested_step_s"] == 1e-3  # measured 3.26 ms
+    assert len(warned) == 1 and "0.005 s exceeds the Jacobi stability limit" in warned[0] and data["warnings"] == warned
+    assert data["arm"]["joints"] == ["joint1", "joint2", "joint3"] and data["config"]["robot"]["urdf"].endswith(".urdf")
+    for stem, r in res.items():
+        de = read_model_description(r.path).defaultExperiment
+        assert (float(de.stepSize), float(de.startTime), float(de.stopTime), float(de.tolerance)) == (5e-3, 0.0, 40.0, 1e-6)
+    with pytest.raises(ModelError, match="elbow.joint = 'elbow'"):
+        build_all(str(tmp_path / "never"), robot={"urdf": "planar_3link", "joints": ["elbow"]})
+    assert not (tmp_path / "never").exists()
