@@ -132,7 +132,9 @@ def _cmd_build(args) -> int:
     check_out_dir(args.out)
     t0 = time.perf_counter()
     kw = {"fmi_version": args.fmi} if args.fmi != 2 else {}
-    results = build_all(args.out, config_path=args.config, step_size=args.step, **kw)
+    robot = ({"urdf": args.urdf, "joints": args.joints.split(",") if args.joints else None, "tip": args.tip}
+             if (args.urdf or args.joints or args.tip) else None)
+    results = build_all(args.out, config_path=args.config, step_size=args.step, robot=robot, **kw)
     _Out.info(format_build(results, time.perf_counter() - t0))
     _Out.info(f"wrote {', '.join(os.path.basename(r.path) for r in results.values())} and build.json in "
               f"{os.path.abspath(args.out)}")
@@ -261,13 +263,17 @@ def _parser() -> argparse.ArgumentParser:
     b = sub.add_parser("build", formatter_class=fmt, epilog=EPILOG, parents=[_common()],
                        help="build the paper's FMUs (plant, controllers, trajectory, disturbance)",
                        description="Build plant.fmu, controller_proposed.fmu, controller_comparison.fmu, trajectory.fmu "
-                                   "and disturbance.fmu from a build configuration, plus build.json. "
-                                   "Example: robofmu build --out out/fmus")
+                                   "and disturbance.fmu from a build configuration (or a URDF arm), plus build.json. "
+                                   "Examples: robofmu build --out out/fmus; "
+                                   "robofmu build --urdf ur5_like --out out/ur5")
     b.add_argument("--out", required=True, help="output folder")
     b.add_argument("--config", help="build configuration TOML (default: the paper preset)")
     b.add_argument("--step", type=float, default=None, help="DefaultExperiment step size [s] (default: computed "
                                                             "from the loop's stability limit)")
     b.add_argument("--fmi", type=int, choices=(2, 3), default=2, help="FMI version")
+    b.add_argument("--urdf", help="a URDF file or a shipped example (ur5_like, panda_like, planar_2link, planar_3link)")
+    b.add_argument("--joints", help="comma-separated joint names, in this order; the other joints are locked at 0")
+    b.add_argument("--tip", help="end-effector link (default: the last link of the chain)")
     b.set_defaults(func=_cmd_build)
 
     v = sub.add_parser("verify", formatter_class=fmt, epilog=EPILOG, parents=[_common()],

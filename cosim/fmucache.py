@@ -96,7 +96,13 @@ def _record(rec: str, path: str, what: dict) -> None:
 
 
 def builtin_what(kind: str, build: dict, fmi: int = 2) -> dict:
-    return {"builtin": kind, "build": build, "fmi": fmi}
+    what = {"builtin": kind, "build": build, "fmi": fmi}
+    from robofmu.robots.stability import urdf_digest
+
+    digest = urdf_digest(build)  # editing a URDF file changes its FMUs
+    if digest is not None:
+        what["urdf_sha256"] = digest
+    return what
 
 
 def model_what(path: str, name: str | None, fmi: int = 2) -> dict:

@@ -160,6 +160,17 @@ def parse_connection(file, key, item) -> tuple[str, str]:
     return item[0], item[1]
 
 
+def _absolute_urdf(build: dict, folder: str) -> dict:
+    """A build table whose relative [robot] urdf path is made absolute against `folder` (the file it is written
+    in); shipped example names (no '/', no .urdf) stay as they are."""
+    rb = build.get("robot") if isinstance(build, dict) else None
+    if isinstance(rb, dict) and isinstance(rb.get("urdf"), str):
+        u = rb["urdf"]
+        if not os.path.isabs(u) and ("/" in u or u.endswith(".urdf")):
+            build = {**build, "robot": {**rb, "urdf": os.path.normpath(os.path.join(folder, u))}}
+    return build
+
+
 def merge(base: dict, over: dict) -> dict:
     """Deep merge of TOML tables (over wins)."""
     out = copy.deepcopy(base)
@@ -214,7 +225,11 @@ def load_with_base(file: str, _seen=None) -> dict:
         raise ScenarioError(file, "scenario.base", base, f"base scenario file not found ({p})")
     parent = load_with_base(p, seen)
     # paths in the base stay relative to the base's folder
+    if isinstance(parent.get("build"), dict):
+        parent["build"] = _absolute_urdf(parent["build"], os.path.dirname(p))
     for inst in parent.get("instances", {}).values():
+        if isinstance(inst, dict) and isinstance(inst.get("build"), dict):
+            inst["build"] = _absolute_urdf(inst["build"], os.path.dirname(p))
         for k in ("fmu", "model"):
             v = inst.get(k) if isinstance(inst, dict) else None
             if isinstance(v, str) and (k == "fmu" or v.split(":")[0].endswith(".py")) and not os.path.isabs(v):
@@ -267,7 +282,8 @@ def scenario_from_dict(d: dict, file: str) -> Scenario:
     if ider and ordering == "gauss-seidel-pc":
         raise ScenarioError(file, "scenario.input_derivatives", ider, "not with ordering gauss-seidel-pc (it already "
                             "averages the inputs); use gauss-seidel or jacobi")
-    build = _table(file, "build", d.get("build", {}))
+    folder = os.path.dirname(os.path.abspath(file))
+    build = _absolute_urdf(_table(file, "build", d.get("build", {})), folder)
     insts = _table(file, "instances", d.get("instances", {}))
     if not insts:
         raise ScenarioError(file, "instances", insts, "at least one [instances.<name>] table is needed")
@@ -285,7 +301,7 @@ def scenario_from_dict(d: dict, file: str) -> Scenario:
         if ("model" in t) == ("fmu" in t):
             raise ScenarioError(file, key, sorted(t), "give exactly one of 'model' (built-in or model file) and 'fmu'")
         start = _start_table(file, f"{key}.start", t.get("start", {}))
-        ib = _table(file, f"{key}.build", t.get("build", {}))
+        ib = _absolute_urdf(_table(file, f"{key}.build", t.get("build", {})), folder)
         if "fmu" in t:
             p = _path(file, f"{key}.fmu", t["fmu"], "an .fmu file")
             if not os.path.isfile(p):
@@ -421,6 +437,17 @@ def resolve_fmus(sc: Scenario, cache_dir: str | None = None, log=None, jobs: int
         if log:
             log(f"building {todo[path][1]} FMU -> {path}")
     items = list(todo.items())
+    builtin_builds = []
+    for _, (what, stem, job) in items:  # the step analysis once per build table, before the workers fork
+        if job[0] == "builtin" and job[2] not in builtin_builds:
+            builtin_builds.append(job[2])
+    for b in builtin_builds:
+        try:
+            from ..robots.stability import default_experiment
+
+            default_experiment(b)
+        except RobofmuError:
+            pass  # reported by the build itself
     if jobs > 1 and len(items) > 1:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
@@ -662,6 +689,10 @@ def run(path_or_scenario, out_dir: str | None = None, fmu_cache_dir: str | None 
         R.check_out_dir(out_dir)
     log = None if quiet else (lambda s: print(s, file=sys.stderr))
     sc, fmus, mds = prepare(sc, fmu_cache_dir, log)
+    step_warnings = step_check(sc, mds)
+    if not quiet:
+        for w in step_warnings:
+            print(f"robofmu run: warning: {w}", file=sys.stderr)
     if out_dir is not None:
         R.start_run(out_dir, sc)
     from .report import final_variables
@@ -675,6 +706,7 @@ def run(path_or_scenario, out_dir: str | None = None, fmu_cache_dir: str | None 
         raise ScenarioError(sc.path, f"instances.{inst.name}", inst.fmu or inst.model,
                             f"cannot be instantiated or initialized: {res.message}")
     summary = R.summary(sc, fmus, res)
+    summary["warnings"] = step_warnings
     loops = {}
     from .report import apply_reports
 
@@ -684,6 +716,16 @@ def run(path_or_scenario, out_dir: str | None = None, fmu_cache_dir: str | None 
     if not quiet:
         print(R.summary_table(summary))
     return RunResult(sc, os.path.abspath(out_dir) if out_dir else "", res, summary, res.complete, fmus, loops)
+
+
+def step_check(sc: Scenario, mds: dict) -> list[str]:
+    """Warnings when the scenario's step exceeds the stability limit of its ordering (robots/stability.py:
+    built-in loops are analysed, prebuilt FMUs compared with their DefaultExperiment stepSize)."""
+    try:
+        from ..robots.stability import check_step
+    except ImportError:  # pragma: no cover
+        return []
+    return check_step(sc, mds)
 
 
 run_scenario = run  # the name earlier releases used

@@ -62,6 +62,7 @@ def model_h(spec: FmuSpec, gen: GeneratedC, guid: str) -> str:
         f"#define RF_NP {spec.np}",
         f"#define RF_NY {spec.ny}",
         f"#define RF_NVARS {len(spec.variables)}",
+        f"#define RF_MAX_OUTPUT_DER_ORDER {spec.max_output_derivative_order}",
         f"#define RF_NVARS3 {len(spec.variables3)}",
         f"#define RF_SZ_ARG {gen.sz_arg}",
         f"#define RF_SZ_RES {gen.sz_res}",

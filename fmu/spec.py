@@ -157,6 +157,13 @@ class FmuSpec:
         self._names = {v.name: v for v in self.variables}
         self._names3 = {v.name: v for v in self.variables3}
 
+    @property
+    def max_output_derivative_order(self) -> int:
+        """1, or 0 for a model that declares itself sampled (options["sampled"]: a digital controller whose
+        outputs are held between samples; the derivative of its continuous-time equations would mislead a
+        master that extrapolates with it)."""
+        return 0 if (self.options or {}).get("sampled") else 1
+
     def vr(self, array: str, index: int) -> int:
         return self._index[(array, index)].value_reference
 
@@ -503,7 +510,8 @@ def _model_description2(spec: FmuSpec, guid: str, source_files: list[str], date:
     L.append("  </ModelExchange>")
     L.append("  <CoSimulation" + _attr("modelIdentifier", spec.model_identifier)
              + ' needsExecutionTool="false" canHandleVariableCommunicationStepSize="true"'
-             + ' canInterpolateInputs="true" maxOutputDerivativeOrder="1" canRunAsynchronuously="false"' + caps + ">")
+             + ' canInterpolateInputs="true"' + _attr("maxOutputDerivativeOrder", spec.max_output_derivative_order)
+             + ' canRunAsynchronuously="false"' + caps + ">")
     L += files
     L.append("  </CoSimulation>")
     L += _unit_definitions(spec, spec.variables)
@@ -571,7 +579,8 @@ def _model_description3(spec: FmuSpec, token: str, date: str) -> str:
     L.append("  <ModelExchange" + _attr("modelIdentifier", spec.model_identifier) + caps
              + ' needsCompletedIntegratorStep="false"/>')
     L.append("  <CoSimulation" + _attr("modelIdentifier", spec.model_identifier) + caps
-             + ' canHandleVariableCommunicationStepSize="true" maxOutputDerivativeOrder="1" hasEventMode="false"/>')
+             + ' canHandleVariableCommunicationStepSize="true"'
+             + _attr("maxOutputDerivativeOrder", spec.max_output_derivative_order) + ' hasEventMode="false"/>')
     L += _unit_definitions(spec, spec.variables3)
     L += _common_tail(spec)
     L.append("  <ModelVariables>")

@@ -33,7 +33,7 @@ import numpy as np
 
 from ..codegen.errors import ModelError
 from .arm import Arm, arm_from_dict, paper_arm
-from .controllers import (KINDS, ControllerConfig, controller_block, controller_config, controller_model, derived_defaults,
+from .controllers import (COMPONENTS, KINDS, ControllerConfig, controller_block, controller_config, controller_model, derived_defaults,
                           disturbance_bound, is_paper_arm)
 from .plant import plant_block, plant_model
 from .signals import SinusoidStep, disturbance_model, paper_disturbance, paper_trajectory, trajectory_model
@@ -46,7 +46,7 @@ else:  # pragma: no cover
 
 SECTIONS = {"arm", "robot", "model", "trajectory", "disturbance", "plant", "controller", "network", "experiment"}
 CONTROLLER_KEYS = {"K1", "K2", "Ks", "gamma", "sigma", "eta", "observer_gain", "eps_bar", "f_bar", "boundary_layer", "substeps",
-                   "discretization", "components", "bandwidth", "observer_bandwidth"}
+                   "discretization", "components", "bandwidth", "observer_bandwidth", "velocity_feedback"}
 DERIVATION_KEYS = ("bandwidth", "observer_bandwidth")
 ROBOT_KEYS = {"urdf", "joints", "tip", "base", "gravity", "tip_point"}
 EXPERIMENT_KEYS = {"start_time", "stop_time", "tolerance", "step"}
@@ -78,7 +78,20 @@ class BuildConfig:
 
     def controller_cfg(self, kind: str) -> ControllerConfig:
         kw = dict(self.controller)
-        kw.update(self.per_controller.get(kind, {}))
+        if isinstance(kw.get("components"), dict):
+            # [controller] components apply to the kinds that have those parts (observer=false leaves the
+            # comparison controller, which has none, alone); [controller.<kind>] components are strict
+            shared = kw["components"]
+            known = {p for parts in COMPONENTS.values() for p in parts}
+            bad = [p for p in shared if p not in known]
+            if bad:
+                raise ModelError(f"controller.components.{bad[0]}", shared[bad[0]],
+                                 f"no controller has a part {bad[0]!r}; parts: {sorted(known)}")
+            kw["components"] = {p: v for p, v in shared.items() if p in COMPONENTS[kind]}
+        own = dict(self.per_controller.get(kind, {}))
+        if isinstance(own.get("components"), dict) and isinstance(kw.get("components"), dict):
+            own["components"] = {**kw["components"], **own["components"]}
+        kw.update(own)
         derive = {k: kw.pop(k) for k in DERIVATION_KEYS if k in kw}
         arm = self.model or self.arm
         kw["arm"] = arm

@@ -39,6 +39,7 @@ from .rbf import make_centres, rbf_basis
 
 KINDS = ("proposed", "comparison", "model-based")
 DISCRETIZATIONS = ("rk4", "exponential-euler")
+VELOCITY_FEEDBACK = ("explicit", "implicit")
 # Parts of a controller that a build can leave out (ablation, docs/claims.md); absent parts are not in
 # the generated code at all.  Which kind has which part:
 COMPONENTS = {
@@ -70,6 +71,9 @@ class ControllerConfig:
     discretization: str = "rk4"  # `step`: "rk4" (classic RK4, inputs held) or "exponential-euler" (one network
     # evaluation per substep: the weights' linear law solved exactly with S(Z), z2 frozen, Euler for the rest)
     components: dict = field(default_factory=dict)  # {part: False} leaves a part out (see COMPONENTS)
+    velocity_feedback: str = "explicit"  # comparison: "explicit" evaluates -K2 z2 - sat(z2/bl) J^T f_bar at the
+    # sample; "implicit" solves it for the velocity error at the next sample (needs exponential-euler; see
+    # implicit_velocity_feedback below and docs/model.md)
 
     def validated(self) -> "ControllerConfig":
         validate_controller(self)
@@ -120,6 +124,18 @@ def validate_controller(c: ControllerConfig) -> None:
         raise ModelError("substeps", c.substeps, "must be a positive integer")
     if c.discretization not in DISCRETIZATIONS:
         raise ModelError("discretization", c.discretization, f"unknown; known: {list(DISCRETIZATIONS)}")
+    if c.velocity_feedback not in VELOCITY_FEEDBACK:
+        raise ModelError("velocity_feedback", c.velocity_feedback, f"unknown; known: {list(VELOCITY_FEEDBACK)}")
+    if c.velocity_feedback == "implicit":
+        if c.kind != "comparison":
+            raise ModelError("velocity_feedback", c.velocity_feedback,
+                             f"the implicit velocity feedback is implemented for the comparison controller, not {c.kind}")
+        if c.discretization != "exponential-euler":
+            raise ModelError("velocity_feedback", c.velocity_feedback,
+                             "needs discretization = \"exponential-euler\": the implicit form keeps the previous sample "
+                             "in update equations, which an RK4 step has not")
+        if c.components.get("robust", True) is False:
+            raise ModelError("velocity_feedback", c.velocity_feedback, "has nothing to do without the robust term")
     if not isinstance(c.components, dict):
         raise ModelError("components", c.components, "must be a table {part = true/false}")
     for part, on in c.components.items():
@@ -244,6 +260,36 @@ def _on(cfg: ControllerConfig, part: str) -> bool:
     return part in COMPONENTS[cfg.kind] and cfg.components.get(part, True)
 
 
+def implicit_velocity_feedback(z2, z2_prev, zv_prev, h_prev, M, K2, g, bl, n):
+    """The comparison controller's velocity feedback -K2 z2 - sat(z2 / bl) g (g = J^T f_bar) discretized
+    implicitly for a sampled loop (docs/model.md, "The comparison controller at 1 kHz").
+
+    Explicit sampling holds a torque whose slope in z2 is K2 + g/bl for a whole sample: with the paper's
+    numbers the loop gain h M^-1 (K2 + g/bl) is about 5 at h = 1 ms (> 2: the loop chatters inside the
+    boundary layer).  The implicit form evaluates the feedback at the velocity error it produces at the
+    next sample, zv = z2 + d - h M^-1 (K2 zv + g sat(zv / bl)), which is stable for any h; d is the change
+    of z2 over one sample that is not due to this feedback, taken from the previous sample
+    (z2 - z2_prev + h_prev M^-1 (K2 zv_prev + g sat(zv_prev / bl))), so that a constant disturbance is
+    met at the continuous law's equilibrium.  The piecewise-linear equation is solved by an active set:
+    every joint inside the layer, then the joints outside it with their saturated term as a constant
+    (twice).  h_prev = 0 (the first sample, or a continuous-time evaluation) gives the continuous law.
+    Returns (zv, sat(zv / bl))."""
+    Minv = ca.inv(M)
+    gp = ca.fmax(g, 0)  # a negative g would make the term destabilizing: the implicit solve treats only g >= 0
+    satp = ca.fmin(ca.fmax(zv_prev / bl, -1), 1)
+    drift = ca.if_else(h_prev > 0, z2 - z2_prev + h_prev * (Minv @ (K2 * zv_prev + gp * satp)), 0)
+    c = z2 + drift
+    eye = ca.DM.eye(n)
+    zv = ca.solve(eye + h_prev * Minv @ ca.diag(K2 + gp / bl), c)
+    for _ in range(2):
+        out = ca.fabs(zv) > bl
+        slope = ca.if_else(out, 0, gp / bl)
+        const = ca.if_else(out, ca.sign(zv) * gp, 0)
+        zv = ca.solve(eye + h_prev * Minv @ ca.diag(K2 + slope), c - h_prev * (Minv @ const))
+    zv = ca.if_else(h_prev > 0, zv, z2)
+    return zv, ca.fmin(ca.fmax(zv / bl, -1), 1)
+
+
 def controller_model(cfg: ControllerConfig, name: str | None = None) -> Model:
     """The controller `cfg.kind` as a Model.
 
@@ -361,11 +407,23 @@ def controller_model(cfg: ControllerConfig, name: str | None = None) -> Model:
             omega_hat = gam + h
             tau = tau - omega_hat
     elif kind == "comparison":
-        tau = -z1 - K2 * z2
-        if robust:
+        implicit = robust and cfg.velocity_feedback == "implicit"
+        if implicit:
             J = fns.jacobian(q, pa)
-            sgn = ca.if_else(bl > 0, ca.fmin(ca.fmax(z2 / ca.fmax(bl, 1e-300), -1), 1), ca.sign(z2))
-            tau = tau - sgn * (J.T @ f_bar)
+            g = J.T @ f_bar
+            h_prev = m.state("h_prev", 0.0, unit="s", description="length of the previous sample (0 before the "
+                             "first: the continuous law)")
+            z2_prev = m.state("z2_prev", z2, unit="rad/s", description="z2 at the previous sample")
+            zv_prev = m.state("zv_prev", z2, unit="rad/s",
+                              description="the implicit velocity error at the previous sample")
+            zv, sgn = implicit_velocity_feedback(z2, z2_prev, zv_prev, h_prev, M, K2, g, bl, n)
+            tau = -z1 - K2 * zv - sgn * g
+        else:
+            tau = -z1 - K2 * z2
+            if robust:
+                J = fns.jacobian(q, pa)
+                sgn = ca.if_else(bl > 0, ca.fmin(ca.fmax(z2 / ca.fmax(bl, 1e-300), -1), 1), ca.sign(z2))
+                tau = tau - sgn * (J.T @ f_bar)
         if network:
             tau = tau + nn
     else:
@@ -407,6 +465,14 @@ def controller_model(cfg: ControllerConfig, name: str | None = None) -> Model:
             m.update(W, ca.horzcat(*[a[i] * Wc[i] - S * (c[i] * z2[i]) for i in range(n)]))
         if observer:
             m.update(gam, gam + hs * gamma_dot)
+        if kind == "comparison" and robust and cfg.velocity_feedback == "implicit":
+            m.update(h_prev, hs)
+            m.update(z2_prev, z2)
+            m.update(zv_prev, zv)
+    if kind == "comparison" and robust and cfg.velocity_feedback == "implicit":
+        # memory of the previous sample: constant between samples (the continuous law has h_prev = 0)
+        for st in (h_prev, z2_prev, zv_prev):
+            m.der(st, 0 * st)
 
     m.output("tau", tau, unit="N.m", description="joint torque command")
     m.output("z1", z1, unit="rad", description="tracking error z1 = q - x_d (eq. 6)")
@@ -422,7 +488,12 @@ def controller_model(cfg: ControllerConfig, name: str | None = None) -> Model:
     if observer:
         m.output("omega_hat", omega_hat, unit="N.m", description="disturbance estimate omega_hat (eq. 24)")
     m.options.update({"kind": kind, "n": n, "nodes": N, "substeps": int(cfg.substeps),
-                      "discretization": cfg.discretization, **({"without": off} if off else {})})
+                      "discretization": cfg.discretization, **({"without": off} if off else {}),
+                      **({"velocity_feedback": "implicit"} if cfg.velocity_feedback == "implicit" else {}),
+                      # exponential Euler is the digital controller of a 1 kHz loop: its torque is held between
+                      # samples, so its FMU offers no output derivatives (a master extrapolating tau with the
+                      # continuous law's derivative would not be simulating this controller)
+                      **({"sampled": True} if cfg.discretization == "exponential-euler" else {})})
     m.data.update({"arm_functions": fns, "centres": centres, "config": cfg})
     return m
 

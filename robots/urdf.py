@@ -43,6 +43,8 @@ and joint: the URDF it is given (`UrdfArm.urdf_xml`) is written by this module a
 """
 from __future__ import annotations
 
+import dataclasses
+
 import math
 import re
 import xml.etree.ElementTree as ET
@@ -468,6 +470,11 @@ def load_urdf(path, joints=None, tip=None, gravity=(0.0, 0.0, -9.81), base=None,
             moving.add(uj.child)
     for k in sub_links:
         lk = ulinks[k]
+        if lk.inertial is not None and lk.inertial.mass == 0 and not any(lk.inertial.inertia):
+            # <mass value="0"> with a zero inertia: a massless frame written out in full, as many published
+            # files do (Pinocchio reads it the same way)
+            ulinks[k] = dataclasses.replace(lk, inertial=None)
+            continue  # declared massless on purpose: its geometry is only for display or collision
         if lk.inertial is None:
             if lk.has_geometry and k in moving:
                 raise p.error(k, "inertial", None,

@@ -18,6 +18,7 @@ from robofmu.cosim.scenario import ScenarioError, parse_scenario, run
 HERE = os.path.dirname(os.path.abspath(__file__))
 SCEN = os.path.join(os.path.dirname(HERE), "scenarios")
 PAPER = os.path.join(SCEN, "paper.toml")
+CONTINUOUS = os.path.join(SCEN, "paper_continuous.toml")  # RK4 controllers: continuous-time outputs
 
 
 @pytest.fixture(scope="session")
@@ -26,6 +27,7 @@ def cache(tmp_path_factory):
     from robofmu.cosim.scenario import resolve_fmus
 
     resolve_fmus(parse_scenario(PAPER), d)
+    resolve_fmus(parse_scenario(CONTINUOUS), d)
     return d
 
 
@@ -219,8 +221,8 @@ def test_previous_results_never_pass_for_a_new_run(tmp_path, cache):
 # accuracy and convergence against the monolithic CVODES reference (2 s)
 
 
-def _errors(tmp_path, cache, ref, ordering, h, T=2.0, foh=False):
-    r = run(PAPER, None, fmu_cache_dir=cache, progress=False, quiet=True, isolate=False,
+def _errors(tmp_path, cache, ref, ordering, h, T=2.0, foh=False, scenario=PAPER):
+    r = run(scenario, None, fmu_cache_dir=cache, progress=False, quiet=True, isolate=False,
             overrides={"stop_time": T, "step": h, "ordering": ordering, "output_interval": 1e-3 if h <= 1e-3 else h,
                        "input_derivatives": foh})
     sig = r.loops["proposed"]
@@ -251,8 +253,8 @@ def test_input_derivatives_make_the_coupling_more_accurate(tmp_path, cache, refe
     """First-order hold on every link (the FMUs' output derivatives set as input derivatives) against inputs
     held: the error against the monolithic reference shrinks."""
     ref = reference_2s["proposed"]
-    _, t_zoh = _errors(tmp_path, cache, ref, ordering, h)
-    _, t_foh = _errors(tmp_path, cache, ref, ordering, h, foh=True)
+    _, t_zoh = _errors(tmp_path, cache, ref, ordering, h, scenario=CONTINUOUS)
+    _, t_foh = _errors(tmp_path, cache, ref, ordering, h, foh=True, scenario=CONTINUOUS)
     assert t_foh < 0.3 * t_zoh, (t_zoh, t_foh)  # the torque after the transient (t >= 0.5 s)
 
 
@@ -263,7 +265,7 @@ def test_input_derivatives_make_the_coupling_more_accurate(tmp_path, cache, refe
 def _paper_master(cache, ordering, h, t_end, compiled, record=None, record_every=3, foh=False):
     from robofmu.cosim.scenario import make_master, prepare
 
-    sc, fmus, _ = prepare(PAPER, cache, overrides={"stop_time": t_end, "step": h, "ordering": ordering,
+    sc, fmus, _ = prepare(CONTINUOUS if foh else PAPER, cache, overrides={"stop_time": t_end, "step": h, "ordering": ordering,
                                                    "output_interval": h * record_every, "input_derivatives": foh})
     return make_master(sc, fmus, record=record, compiled=compiled)
 
@@ -306,3 +308,16 @@ def test_bad_out_dir_fails_before_simulating(tmp_path, cache):
     f.write_text("x")
     with pytest.raises(OutputError, match="not a folder"):
         run(loop(tmp_path), str(f), fmu_cache_dir=cache, progress=False, quiet=True)
+
+
+def test_sampled_controllers_offer_no_output_derivatives(cache):
+    """scenarios/paper.toml's controllers are 1 kHz digital controllers (exponential Euler): their torque is held
+    between samples, so their FMUs declare maxOutputDerivativeOrder = 0; the plant and the sources keep 1."""
+    from robofmu.cosim.scenario import prepare
+
+    sc, fmus, mds = prepare(PAPER, cache)
+    order = {n: int(md.coSimulation.maxOutputDerivativeOrder) for n, md in mds.items()}
+    assert order == {"trajectory": 1, "disturbance": 1, "plant_proposed": 1, "proposed": 0, "plant_comparison": 1,
+                     "comparison": 0}, order
+    sc2, _, mds2 = prepare(CONTINUOUS, cache)
+    assert int(mds2["proposed"].coSimulation.maxOutputDerivativeOrder) == 1

@@ -1,4 +1,4 @@
-"""The paper's three FMUs (plant, proposed and comparison controller) built by robofmu.fmu.project.
+"""The paper's three FMUs (plant, proposed and comparison controller) built by robofmu.robots.project.
 
 One build of the three FMUs per session (with -Werror), shared by every test.  Everything that
 loads an FMU binary runs in a subprocess with a timeout (a crash in C fails one test, not pytest):
@@ -19,7 +19,7 @@ import pytest
 from isolated import run_isolated
 
 TESTS = os.path.dirname(os.path.abspath(__file__))
-STEMS = ("plant", "controller_proposed", "controller_comparison")
+STEMS = ("plant", "controller_proposed", "controller_comparison", "trajectory", "disturbance")
 MISMATCH_TOML = '[model]\npreset = "paper_2link"\nmass_scale = 1.3\n'
 
 
@@ -49,20 +49,29 @@ def _instance(fmu_path, start=None, name="inst"):
     return md, s, vr
 
 
-def _u(k, xd):
-    """Controller inputs [q1, q2, qd1, qd2] near the desired trajectory xd = [xd1, xd2, xd_dot1, xd_dot2] at
-    step k (so that the RBF inputs stay near the centres and the weights adapt visibly)."""
+U_NAMES = ("q[1]", "q[2]", "qd[1]", "qd[2]", "xd[1]", "xd[2]", "xd_dot[1]", "xd_dot[2]", "xd_ddot[1]", "xd_ddot[2]")
+
+
+def _trajectory(t):
+    """The paper's x_d(t) = [0.14 sin(0.5 t), 0.14 cos(0.5 t)] and its first two derivatives."""
+    return [0.14 * math.sin(0.5 * t), 0.14 * math.cos(0.5 * t), 0.07 * math.cos(0.5 * t), -0.07 * math.sin(0.5 * t),
+            -0.035 * math.sin(0.5 * t), -0.035 * math.cos(0.5 * t)]
+
+
+def _u(k):
+    """Controller inputs [q, qd, x_d, x_d', x_d''] at step k: the measurement near the desired trajectory (so that
+    the RBF inputs stay near the centres and the weights adapt visibly)."""
     t = 1e-3 * k
+    xd = _trajectory(t)
     return [xd[0] + 0.05 * math.sin(7.0 * t), xd[1] - 0.04 * math.cos(5.0 * t),
-            xd[2] + 0.35 * math.cos(7.0 * t), xd[3] + 0.2 * math.sin(5.0 * t)]
+            xd[2] + 0.35 * math.cos(7.0 * t), xd[3] + 0.2 * math.sin(5.0 * t)] + xd
 
 
 def _steps(s, vr, vr_all, k0, n, t, h=1e-3):
-    vr_u = [vr[n] for n in ("q[1]", "q[2]", "qd[1]", "qd[2]")]
-    vr_xd = [vr[n] for n in ("xd[1]", "xd[2]", "xd_dot[1]", "xd_dot[2]")]
+    vr_u = [vr[n] for n in U_NAMES]
     rec = []
     for k in range(k0, k0 + n):
-        s.setReal(vr_u, _u(k, s.getReal(vr_xd)))
+        s.setReal(vr_u, _u(k))
         s.doStep(t, h)
         t += h
         rec.append(s.getReal(vr_all))
@@ -70,7 +79,7 @@ def _steps(s, vr, vr_all, k0, n, t, h=1e-3):
 
 
 def sc_verify_all(out_dir):
-    from robofmu.fmu.project import verify_all
+    from robofmu.robots.project import verify_all
     from robofmu.fmu.verify import format_report
 
     reports = verify_all(out_dir, n_random=5, duration=2.0)
@@ -99,10 +108,10 @@ def sc_simulate_alone(out_dir):
 def sc_controller_state(out_dir):
     """FMU state get/set/serialize of the proposed controller after 300 varying steps; tau vs Block."""
     import numpy as np
-    from robofmu.fmu.project import blocks_from_config
+    from robofmu.robots.project import blocks_from_config
 
     md, s, vr = _instance(os.path.join(out_dir, "controller_proposed.fmu"))
-    vr_u = [vr[n] for n in ("q[1]", "q[2]", "qd[1]", "qd[2]")]
+    vr_u = [vr[n] for n in U_NAMES]
     names = [v.name for v in md.modelVariables if v.causality in ("output", "local")]
     vr_all = [vr[n] for n in names]
     x_names = [n for n in names if n.startswith("x.")]
@@ -123,7 +132,7 @@ def sc_controller_state(out_dir):
     s.freeFMUstate(st2)
     # tau from the FMU vs the Block's output Function at the same (t, x, u, p)
     blk = blocks_from_config({})["controller_proposed"]
-    u = [0.37, -0.41, 1.3, -0.7]
+    u = [0.37, -0.41, 1.3, -0.7] + _trajectory(tc)
     s.setReal(vr_u, u)
     y_fmu = s.getReal([vr[v.name] for v in md.modelVariables if v.causality == "output"])
     x_now = np.array(s.getReal([vr[n] for n in x_names]))
@@ -142,7 +151,7 @@ def sc_controller_state(out_dir):
 def sc_mismatch(paper_fmu, mismatch_fmu, p_mismatch_names, p_mismatch_values):
     """tau of the paper and the mismatched controller at the same inputs; then the paper FMU with the
     mismatched parameter values."""
-    u = [0.3, -0.2, 0.5, -0.4]
+    u = [0.3, -0.2, 0.5, -0.4] + _trajectory(0.0)
     out = {}
     for key, path, start in (("paper", paper_fmu, None), ("mismatch", mismatch_fmu, None),
                              ("paper_with_mismatch_params", paper_fmu, dict(zip(p_mismatch_names, p_mismatch_values)))):
@@ -151,7 +160,7 @@ def sc_mismatch(paper_fmu, mismatch_fmu, p_mismatch_names, p_mismatch_values):
             s.terminate()
             s.freeInstance()
             md, s, vr = _instance(path, start={vr[n]: v for n, v in start.items()})
-        s.setReal([vr[n] for n in ("q[1]", "q[2]", "qd[1]", "qd[2]")], u)
+        s.setReal([vr[n] for n in U_NAMES], u)
         taus = [s.getReal([vr["tau[1]"], vr["tau[2]"]])]
         for k in range(10):
             s.doStep(k * 1e-3, 1e-3)
@@ -168,7 +177,7 @@ def sc_mismatch(paper_fmu, mismatch_fmu, p_mismatch_names, p_mismatch_values):
 
 @pytest.fixture(scope="session")
 def paper(tmp_path_factory):
-    from robofmu.fmu.project import build_all
+    from robofmu.robots.project import build_all
 
     out = tmp_path_factory.mktemp("paper_fmus")
     results = build_all(str(out), None, jobs=2, extra_cflags=["-Werror"])
@@ -185,12 +194,13 @@ def controller_state(paper):
 # ------------------------------------------------------------------------------------------
 
 def test_build_all_writes_fmus_and_build_json(paper):
-    from robofmu.fmu.project import read_build_json
+    from robofmu.robots.project import read_build_json
 
     out, results = paper
     assert list(results) == list(STEMS)
     data = read_build_json(out)
-    assert data["config"] == {} and data["config_path"] is None and data["step_size"] == 1e-3
+    assert data["config"] == {} and data["config_path"] is None
+    assert data["step_size"] == data["default_experiment"]["step_size"] == 1e-4  # the computed Jacobi-safe step
     assert data["tools"]["cflags"].endswith("-O2 -fPIC -fvisibility=hidden -O3 -Werror")
     for stem in STEMS:
         r = results[stem]
@@ -199,25 +209,28 @@ def test_build_all_writes_fmus_and_build_json(paper):
         assert e["guid"] == r.guid and e["model_identifier"] == stem and e["file"] == stem + ".fmu"
         assert e["c_bytes"] == r.c_bytes > 0 and e["compile_seconds"] > 0
         assert r.compiler_warnings == ""  # -Wall -Wextra -pedantic -Werror, only -Wno-unused-parameter on casadi.c
-    assert data["fmus"]["controller_proposed"]["sizes"] == {"nx": 516, "nu": 4, "np": 552, "ny": 22}
+    # x = [xi, W (256 x 2), gamma_obs]; u = [q, qd, xd, xd_dot, xd_ddot]; p: gains, nominal model, W0, ...
+    assert data["fmus"]["controller_proposed"]["sizes"] == {"nx": 516, "nu": 10, "np": 540, "ny": 18}
     assert not [f for f in os.listdir(out) if f.endswith(".part")]
-    # compact C: the mapped RBF node and the MX calls of deriv keep the controller below 250 kB
-    assert results["controller_proposed"].c_bytes < 250_000
+    # compact C: the mapped RBF node and the MX calls of deriv keep the controller (with its Model Exchange,
+    # directional-derivative, output-derivative and input-ramp functions) below 500 kB
+    assert results["controller_proposed"].c_bytes < 500_000
 
 
 def test_verify_all_bit_identical(paper):
     r = run_scenario("sc_verify_all", paper[0], timeout=240)
-    assert len(r["reports"]) == 3, r["text"]
+    assert len(r["reports"]) == len(STEMS), r["text"]
     for rep in r["reports"]:
         assert rep["ok"], r["text"]
         assert rep["max_err"] <= 1e-12, r["text"]
-        assert rep["steps"] == 5 * 5 + 2000
-        assert rep["compared"]["state"] > 0 and rep["compared"]["output"] > 0
+        assert rep["steps"] >= 5 * 5 + 2000  # random cases + the 2 s trajectory (+ the FMU's own defaults)
+        assert rep["compared"]["output"] > 0
+        assert rep["compared"]["state"] > 0 or rep["id"] in ("trajectory", "disturbance")  # sources have no state
     print(r["text"])
 
 
 def test_verify_all_reports_stale_guid(paper, tmp_path):
-    from robofmu.fmu.project import BUILD_JSON, read_build_json, verify_all
+    from robofmu.robots.project import BUILD_JSON, read_build_json, verify_all
 
     out = paper[0]
     for f in os.listdir(out):
@@ -282,7 +295,7 @@ def test_controller_tau_equals_block_output(controller_state):
 
 def test_mismatched_nominal_model_changes_tau(paper, tmp_path):
     import numpy as np
-    from robofmu.codegen.config import load_config
+    from robofmu.robots.config import load_config
     from robofmu.fmu.build import build_fmu
     from fmpy import read_model_description
 
@@ -309,13 +322,20 @@ def test_model_structure(paper):
 
     out = paper[0]
     md = read_model_description(os.path.join(out, "plant.fmu"))
-    assert md.outputs and all(o.dependencies == [] for o in md.outputs)  # no direct feedthrough of tau
+
+    def inputs_of(o):  # ModelStructure lists states too (Model Exchange); the inputs are what a master orders by
+        return sorted(d.name for d in o.dependencies if not d.name.startswith("x."))
+
+    deps = {o.variable.name: inputs_of(o) for o in md.outputs}
+    # no direct feedthrough of tau; the end-effector force reaches tau_f = J^T f directly
+    assert all(not any(d.startswith("tau[") for d in v) for v in deps.values()), deps
+    assert deps["q[1]"] == [] and deps["tau_f[1]"] == ["f[1]", "f[2]"], deps
     for stem in ("controller_proposed", "controller_comparison"):
         md = read_model_description(os.path.join(out, stem + ".fmu"))
-        deps = {o.variable.name: sorted(d.name for d in o.dependencies) for o in md.outputs}
+        deps = {o.variable.name: inputs_of(o) for o in md.outputs}
         for i in (1, 2):
-            assert deps[f"tau[{i}]"] == ["q[1]", "q[2]", "qd[1]", "qd[2]"], deps
-        assert deps["xd[1]"] == []  # x_d(t) has no feedthrough
+            assert {"q[1]", "q[2]", "qd[1]", "qd[2]", "xd[1]", "xd[2]"} <= set(deps[f"tau[{i}]"]), deps
+        assert deps["z1[1]"] == ["q[1]", "xd[1]"], deps  # z1 = q - x_d, element by element
         names = {v.name: v for v in md.modelVariables}
         assert names["W0[256,2]"].causality == "parameter" and names["x.W[256,2]"].causality == "local"
         assert md.coSimulation.canHandleVariableCommunicationStepSize
@@ -324,7 +344,7 @@ def test_model_structure(paper):
 def test_bad_config_raises_before_codegen(tmp_path, monkeypatch):
     from robofmu.codegen.errors import ModelError, RobofmuError
     from robofmu.fmu import build as fmu_build
-    from robofmu.fmu.project import build_all
+    from robofmu.robots.project import build_all
 
     def no_codegen(*a, **k):  # pragma: no cover - must not be reached
         raise AssertionError("C generated for a bad config")
@@ -348,7 +368,7 @@ def test_bad_config_raises_before_codegen(tmp_path, monkeypatch):
 
 def test_compiler_failure_in_worker_raises_fmu_build_error(paper, tmp_path):
     from robofmu.fmu.build import FmuBuildError
-    from robofmu.fmu.project import BUILD_JSON, build_all
+    from robofmu.robots.project import BUILD_JSON, build_all
 
     out = tmp_path / "out"
     out.mkdir()

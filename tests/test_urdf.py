@@ -1,5 +1,6 @@
 """URDF arms: the loader's checks, and the dynamics against the planar chain and against Pinocchio."""
 import dataclasses
+import os
 import math
 import zlib
 from pathlib import Path
@@ -273,6 +274,20 @@ def _case(name, tmp_path):
         arm = load_urdf(path, tip="panda_leftfinger")
         assert arm.n == 8 and arm.locked == ("panda_finger_joint2",)
         return arm, path
+    if name in ("published_ur5", "published_panda"):  # third-party files (example-robot-data, BSD-3)
+        import site
+
+        rel = {"published_ur5": "ur_description/urdf/ur5_robot.urdf",
+               "published_panda": "panda_description/urdf/panda.urdf"}[name]
+        path = next((os.path.join(sp, "cmeel.prefix", "share", "example-robot-data", "robots", rel)
+                     for sp in site.getsitepackages()
+                     if os.path.isfile(os.path.join(sp, "cmeel.prefix", "share", "example-robot-data", "robots", rel))),
+                    None)
+        if path is None:
+            pytest.skip("example-robot-data is not installed")
+        # the published files declare massless frames as <mass value="0"> with a zero inertia
+        arm = load_urdf(path, tip="panda_hand" if name == "published_panda" else None)
+        return arm, path
     if name == "mixed":  # prismatic + continuous + unaligned axes + rotated inertias + a side branch
         path = _mixed_urdf(tmp_path)
         arm = load_urdf(path, tip="spinner", gravity=(0.3, -1.2, -9.7), tip_point=(0.05, 0.0, -0.02))
@@ -282,7 +297,7 @@ def _case(name, tmp_path):
 
 
 PIN_CASES = SPATIAL + ["ur5_tip_wrist2", "ur5_permuted", "ur5_elbow_only", "panda_two_joints", "panda_joint7_locked",
-                       "panda_fingers", "panda_left_finger", "mixed"]
+                       "panda_fingers", "panda_left_finger", "mixed", "published_ur5", "published_panda"]
 
 
 @needs_pinocchio

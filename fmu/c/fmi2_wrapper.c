@@ -937,9 +937,10 @@ fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReferenc
             RF_ERR(fname, "Variable %s (vr %u) is %s, not an output", v->name, vr[i], rf_kind_name(v));
             return fmi2Error;
         }
-        if (order[i] != 1) {
-            RF_ERR(fname, "Variable %s: derivative order %d is not available (maxOutputDerivativeOrder = 1)",
-                     v->name, (int)order[i]);
+        if (order[i] != 1 || RF_MAX_OUTPUT_DER_ORDER < 1) {
+            RF_ERR(fname, "Variable %s: derivative order %d is not available (maxOutputDerivativeOrder = %d%s)",
+                     v->name, (int)order[i], RF_MAX_OUTPUT_DER_ORDER,
+                     RF_MAX_OUTPUT_DER_ORDER < 1 ? ": a sampled model's outputs are constant between samples" : "");
             return fmi2Error;
         }
     }

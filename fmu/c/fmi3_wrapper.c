@@ -1181,9 +1181,10 @@ fmi3Status fmi3GetOutputDerivatives(fmi3Instance instance, const fmi3ValueRefere
             RF_ERR(fname, "Variable %s (vr %u) is %s, not an output", v->name, valueReferences[i], rf_kind3(v));
             return fmi3Error;
         }
-        if (orders[i] != 1) {
-            RF_ERR(fname, "Variable %s: derivative order %d is not available (maxOutputDerivativeOrder = 1)", v->name,
-                   (int)orders[i]);
+        if (orders[i] != 1 || RF_MAX_OUTPUT_DER_ORDER < 1) {
+            RF_ERR(fname, "Variable %s: derivative order %d is not available (maxOutputDerivativeOrder = %d%s)", v->name,
+                   (int)orders[i], RF_MAX_OUTPUT_DER_ORDER,
+                   RF_MAX_OUTPUT_DER_ORDER < 1 ? ": a sampled model's outputs are constant between samples" : "");
             return fmi3Error;
         }
     }
