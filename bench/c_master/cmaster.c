@@ -1,23 +1,30 @@
-/* cmaster.c: the C limit for bench/bench_cosim.py.
+/* cmaster.c: a fixed-step FMI 2.0 Co-Simulation master for any graph of FMUs, in plain C: the limit
+ * robofmu's master is measured against (bench/bench_cosim.py).
  *
- * A two-FMU fixed-step FMI 2.0 Co-Simulation master (plant + controller) with the fmi2 functions
- * called directly through dlopen/dlsym: no wrapper, no checks in the loop beyond the status codes.
- * It mirrors robofmu's cosim/master.py (docs/cosim.md):
- *   instantiate (fmi2CallbackFunctions with calloc/free and a logger), fmi2SetupExperiment(t0, stop),
- *   fmi2EnterInitializationMode, the Gauss-Seidel exchange twice (plant q,qd -> controller q,qd;
- *   controller tau -> plant tau), fmi2ExitInitializationMode; then for k = 0..K with t_k = t0 + k*h:
- *     gauss-seidel: get plant y -> set controller u -> get controller tau -> set plant tau,
- *                   record, doStep plant, doStep controller
- *     jacobi:       get plant y, get controller tau, record, set controller u, set plant tau,
- *                   doStep plant, doStep controller
- * Recording copies the exchanged values (t, plant outputs, controller tau) into a preallocated
- * array (no extra fmi2 call) that is written to a binary file after the loop.
+ * It reads a graph that bench_cosim.py writes from robofmu's resolved Master (value references, links
+ * in feedthrough order, start values, record groups), dlopen()s every binary, calls the fmi2
+ * functions directly and makes the calls cosim/master.py makes, in the same order:
+ *   per instance: fmi2Instantiate (calloc/free, a logger), fmi2SetupExperiment(t0, stop), the start
+ *   values (fmi2SetReal), fmi2EnterInitializationMode; then max(2, instances) Gauss-Seidel exchanges
+ *   in initialization mode; fmi2ExitInitializationMode; then for k = 0..K, t_k = t0 + k*h:
+ *     gauss-seidel     each link: get, set (feedthrough order); record; doStep every instance
+ *     jacobi           every get; record; every set; doStep every instance
+ *     gauss-seidel-pc  Gauss-Seidel exchange, record; save every FMU state, doStep, exchange at t + h,
+ *                      restore, set the averaged inputs (u_k + u_{k+1})/2, doStep again
+ * Recording: every record group's fmi2GetReal into a preallocated table every RECORD_EVERY steps and at
+ * the end (as the master), written to OUT_FILE after the loop.  No bound checks: a status above
+ * fmi2Warning stops the run (the rows recorded so far are written).
+ * With TIMED = 1 every fmi2DoStep is timed (clock_gettime) and summed per instance: the floor of a
+ * graph is the doStep time of its plant and controller instances.
  *
- * usage: cmaster PLANT_SO PLANT_GUID PLANT_RESOURCES_URI CTRL_SO CTRL_GUID CTRL_RESOURCES_URI
- *                T0 T_STOP H ORDERING OUT_FILE|-
- *                PLANT_OUT_VRS PLANT_IN_VRS CTRL_IN_VRS CTRL_OUT_VRS      (comma-separated lists)
- * A status worse than fmi2Warning in the loop stops the run; the rows recorded so far are written.
- * Prints one line of JSON: {"complete":..,"message":..,"rows":..,"steps":K,"init_s":..,"loop_s":..,...}.
+ * usage: cmaster GRAPH_FILE OUT_FILE|- TIMED
+ * GRAPH_FILE, whitespace-separated tokens:
+ *   t0 t_stop h K record_every ordering(gauss-seidel|jacobi|gauss-seidel-pc) ninst nlinks nrec
+ *   ninst x  { name so guid resources_uri nstart vr_1..vr_n value_1..value_n }
+ *   nlinks x { src dst n svr_1..svr_n dvr_1..dvr_n }      (Real links, in feedthrough order)
+ *   nrec x   { inst n vr_1..vr_n }                         (Real record groups, table columns in order)
+ * Prints one line of JSON: complete, message, steps, rows, ncol, init_s, loop_s, total_s, dostep_s[],
+ * dostep_calls[].
  * Build: gcc -O2 -std=c99 -o cmaster cmaster.c -ldl -lm (bench_cosim.py does this in a temp dir)
  */
 #define _POSIX_C_SOURCE 200809L
@@ -31,6 +38,7 @@
 
 typedef void *fmi2Component;
 typedef void *fmi2ComponentEnvironment;
+typedef void *fmi2FMUstate;
 typedef unsigned int fmi2ValueReference;
 typedef double fmi2Real;
 typedef int fmi2Boolean;
@@ -53,9 +61,13 @@ typedef fmi2Status (*fComp)(fmi2Component);
 typedef fmi2Status (*fGetReal)(fmi2Component, const fmi2ValueReference *, size_t, fmi2Real *);
 typedef fmi2Status (*fSetReal)(fmi2Component, const fmi2ValueReference *, size_t, const fmi2Real *);
 typedef fmi2Status (*fDoStep)(fmi2Component, fmi2Real, fmi2Real, fmi2Boolean);
+typedef fmi2Status (*fGetState)(fmi2Component, fmi2FMUstate *);
+typedef fmi2Status (*fSetState)(fmi2Component, fmi2FMUstate);
+typedef fmi2Status (*fFreeState)(fmi2Component, fmi2FMUstate *);
 
+#define MAXV 256
 typedef struct {
-    const char *name;
+    char name[128];
     void *lib;
     fmi2Component c;
     fInstantiate instantiate;
@@ -65,7 +77,29 @@ typedef struct {
     fGetReal getReal;
     fSetReal setReal;
     fDoStep doStep;
+    fGetState getState;
+    fSetState setState;
+    fFreeState freeState;
+    fmi2FMUstate state;
+    size_t nstart;
+    fmi2ValueReference svr[MAXV];
+    double sval[MAXV];
+    double step_s;
+    long step_calls;
 } Fmu;
+
+typedef struct {
+    int src, dst;
+    size_t n;
+    fmi2ValueReference svr[MAXV], dvr[MAXV];
+    double buf[MAXV], save[MAXV];
+} Link;
+
+typedef struct {
+    int inst;
+    size_t n, col;
+    fmi2ValueReference vr[MAXV];
+} Rec;
 
 static const char *STATUS[] = {"fmi2OK", "fmi2Warning", "fmi2Discard", "fmi2Error", "fmi2Fatal", "fmi2Pending"};
 
@@ -97,8 +131,7 @@ static void *sym(Fmu *f, const char *n) {
     return p;
 }
 
-static void load(Fmu *f, const char *name, const char *so) {
-    f->name = name;
+static void load(Fmu *f, const char *so) {
     f->lib = dlopen(so, RTLD_NOW | RTLD_LOCAL);
     if (!f->lib) die("dlopen %s: %s", so, dlerror());
     f->instantiate = (fInstantiate)sym(f, "fmi2Instantiate");
@@ -110,18 +143,9 @@ static void load(Fmu *f, const char *name, const char *so) {
     f->getReal = (fGetReal)sym(f, "fmi2GetReal");
     f->setReal = (fSetReal)sym(f, "fmi2SetReal");
     f->doStep = (fDoStep)sym(f, "fmi2DoStep");
-}
-
-static size_t parse_vrs(const char *s, fmi2ValueReference *out, size_t cap) {
-    size_t n = 0;
-    char *end;
-    while (*s) {
-        if (n == cap) die("too many value references in %s", s);
-        out[n++] = (fmi2ValueReference)strtoul(s, &end, 10);
-        if (end == s) die("bad value reference list");
-        s = (*end == ',') ? end + 1 : end;
-    }
-    return n;
+    f->getState = (fGetState)sym(f, "fmi2GetFMUstate");
+    f->setState = (fSetState)sym(f, "fmi2SetFMUstate");
+    f->freeState = (fFreeState)sym(f, "fmi2FreeFMUstate");
 }
 
 static double now(void) {
@@ -130,9 +154,24 @@ static double now(void) {
     return ts.tv_sec + 1e-9 * ts.tv_nsec;
 }
 
+static FILE *in;
+static void tok(char *out, size_t cap) {
+    if (fscanf(in, "%1023s", out) != 1) die("graph file ended early");
+    if (strlen(out) >= cap) die("token too long: %s", out);
+}
+static long tol(void) {
+    char s[1024];
+    tok(s, sizeof s);
+    return strtol(s, NULL, 10);
+}
+static double tod(void) {
+    char s[1024];
+    tok(s, sizeof s);
+    return strtod(s, NULL);
+}
+
 static char stop_msg[512] = "";
 
-/* in the loop: a status worse than fmi2Warning stops the run; the rows recorded so far are kept */
 #define LCHECK(f, call, what, t)                                                                          \
     do {                                                                                                  \
         fmi2Status st_ = (call);                                                                          \
@@ -143,117 +182,143 @@ static char stop_msg[512] = "";
         }                                                                                                 \
     } while (0)
 
-#define CHECK(f, call, what, t)                                                                          \
-    do {                                                                                                 \
-        fmi2Status st_ = (call);                                                                         \
-        if (st_ > fmi2Warning) die("%s: %s returned %s at t = %.10g s", (f)->name, what, STATUS[st_], t); \
+#define CHECK(f, call, what)                                                              \
+    do {                                                                                  \
+        fmi2Status st_ = (call);                                                          \
+        if (st_ > fmi2Warning) die("%s: %s returned %s", (f)->name, what, STATUS[st_]); \
     } while (0)
 
 int main(int argc, char **argv) {
-    if (argc != 16) die("usage: see the header of cmaster.c (got %d arguments)", argc - 1);
-    Fmu P, C;
-    const double t0 = atof(argv[7]), t_stop = atof(argv[8]), h = atof(argv[9]);
-    /* ORDERING "gauss-seidel:timed" also times every call class (clock_gettime around each call) */
-    const int timed = strstr(argv[10], ":timed") != NULL;
-    const int gs = strncmp(argv[10], "gauss-seidel", 12) == 0;
-    if (!gs && strncmp(argv[10], "jacobi", 6) != 0) die("ordering must be gauss-seidel or jacobi");
-    const char *out_file = argv[11];
-    fmi2ValueReference pout[16], pin[16], cin[16], cout[16];
-    const size_t npo = parse_vrs(argv[12], pout, 16), npi = parse_vrs(argv[13], pin, 16);
-    const size_t nci = parse_vrs(argv[14], cin, 16), nco = parse_vrs(argv[15], cout, 16);
-    if (npo != nci || nco != npi) die("connection sizes differ");
-    const long K = lround((t_stop - t0) / h);
-    const size_t ncol = 1 + npo + nco;
-    double *rec = malloc(sizeof(double) * ncol * (size_t)(K + 1));
-    double y[16], u[16];
-    if (!rec) die("out of memory");
-
+    if (argc != 4) die("usage: cmaster GRAPH_FILE OUT_FILE|- TIMED");
+    in = fopen(argv[1], "r");
+    if (!in) die("cannot open %s", argv[1]);
+    const char *out_file = argv[2];
+    const int timed = atoi(argv[3]);
+    const double t0 = tod(), t_stop = tod(), h = tod();
+    const long K = tol(), every = tol();
+    char ord[64];
+    tok(ord, sizeof ord);
+    const int pc = strcmp(ord, "gauss-seidel-pc") == 0, jacobi = strcmp(ord, "jacobi") == 0;
+    if (!pc && !jacobi && strcmp(ord, "gauss-seidel") != 0) die("unknown ordering %s", ord);
+    const int ni = (int)tol(), nl = (int)tol(), nr = (int)tol();
+    Fmu *F = calloc((size_t)ni, sizeof(Fmu));
+    Link *L = calloc((size_t)(nl > 0 ? nl : 1), sizeof(Link));
+    Rec *R = calloc((size_t)(nr > 0 ? nr : 1), sizeof(Rec));
+    char so[4096], guid[1024], res[4096];
     double tic = now();
-    load(&P, "plant", argv[1]);
-    load(&C, "controller", argv[4]);
-    P.c = P.instantiate("plant", fmi2CoSimulation, argv[2], argv[3], &CALLBACKS, 0, 0);
-    C.c = C.instantiate("controller", fmi2CoSimulation, argv[5], argv[6], &CALLBACKS, 0, 0);
-    if (!P.c || !C.c) die("fmi2Instantiate failed");
-    CHECK(&P, P.setupExperiment(P.c, 0, 0.0, t0, 1, t_stop), "fmi2SetupExperiment", t0);
-    CHECK(&C, C.setupExperiment(C.c, 0, 0.0, t0, 1, t_stop), "fmi2SetupExperiment", t0);
-    CHECK(&P, P.enterInit(P.c), "fmi2EnterInitializationMode", t0);
-    CHECK(&C, C.enterInit(C.c), "fmi2EnterInitializationMode", t0);
-    for (int it = 0; it < 2; it++) { /* as cosim/master.py: the Gauss-Seidel exchange twice */
-        CHECK(&P, P.getReal(P.c, pout, npo, y), "fmi2GetReal", t0);
-        CHECK(&C, C.setReal(C.c, cin, nci, y), "fmi2SetReal", t0);
-        CHECK(&C, C.getReal(C.c, cout, nco, u), "fmi2GetReal", t0);
-        CHECK(&P, P.setReal(P.c, pin, npi, u), "fmi2SetReal", t0);
+    for (int i = 0; i < ni; i++) {
+        tok(F[i].name, sizeof F[i].name);
+        tok(so, sizeof so);
+        tok(guid, sizeof guid);
+        tok(res, sizeof res);
+        F[i].nstart = (size_t)tol();
+        if (F[i].nstart > MAXV) die("too many start values");
+        for (size_t j = 0; j < F[i].nstart; j++) F[i].svr[j] = (fmi2ValueReference)tol();
+        for (size_t j = 0; j < F[i].nstart; j++) F[i].sval[j] = tod();
+        load(&F[i], so);
+        F[i].c = F[i].instantiate(F[i].name, fmi2CoSimulation, guid, res, &CALLBACKS, 0, 0);
+        if (!F[i].c) die("%s: fmi2Instantiate failed", F[i].name);
     }
-    CHECK(&P, P.exitInit(P.c), "fmi2ExitInitializationMode", t0);
-    CHECK(&C, C.exitInit(C.c), "fmi2ExitInitializationMode", t0);
+    for (int j = 0; j < nl; j++) {
+        L[j].src = (int)tol(), L[j].dst = (int)tol(), L[j].n = (size_t)tol();
+        if (L[j].n > MAXV) die("link too wide");
+        for (size_t e = 0; e < L[j].n; e++) L[j].svr[e] = (fmi2ValueReference)tol();
+        for (size_t e = 0; e < L[j].n; e++) L[j].dvr[e] = (fmi2ValueReference)tol();
+    }
+    size_t ncol = 0;
+    for (int r = 0; r < nr; r++) {
+        R[r].inst = (int)tol(), R[r].n = (size_t)tol(), R[r].col = ncol;
+        if (R[r].n > MAXV) die("record group too wide");
+        for (size_t e = 0; e < R[r].n; e++) R[r].vr[e] = (fmi2ValueReference)tol();
+        ncol += R[r].n;
+    }
+    fclose(in);
+    const long nrows = K / every + 2;
+    double *tab = malloc(sizeof(double) * (ncol + 1) * (size_t)nrows); /* column 0: time */
+    if (!tab) die("out of memory");
+
+    for (int i = 0; i < ni; i++) {
+        CHECK(&F[i], F[i].setupExperiment(F[i].c, 0, 0.0, t0, 1, t_stop), "fmi2SetupExperiment");
+        if (F[i].nstart) CHECK(&F[i], F[i].setReal(F[i].c, F[i].svr, F[i].nstart, F[i].sval), "fmi2SetReal (start)");
+        CHECK(&F[i], F[i].enterInit(F[i].c), "fmi2EnterInitializationMode");
+    }
+    for (int it = 0; it < (ni > 2 ? ni : 2); it++)
+        for (int j = 0; j < nl; j++) {
+            CHECK(&F[L[j].src], F[L[j].src].getReal(F[L[j].src].c, L[j].svr, L[j].n, L[j].buf), "fmi2GetReal (init)");
+            CHECK(&F[L[j].dst], F[L[j].dst].setReal(F[L[j].dst].c, L[j].dvr, L[j].n, L[j].buf), "fmi2SetReal (init)");
+        }
+    for (int i = 0; i < ni; i++) CHECK(&F[i], F[i].exitInit(F[i].c), "fmi2ExitInitializationMode");
     double t_init = now();
 
-    long k = 0, rows = 0;
-    /* call classes: plant get y, controller set u, controller get tau, plant set tau, plant doStep, controller doStep */
-    double acc[6] = {0, 0, 0, 0, 0, 0};
-#define TIMED(i, f, call, what, t)            \
-    do {                                      \
-        double a_ = now();                    \
-        LCHECK(f, call, what, t);             \
-        acc[i] += now() - a_;                 \
-    } while (0)
-    if (timed && gs) {
-        for (k = 0;; k++) {
-            const double t = t0 + k * h;
-            double *r = rec + (size_t)k * ncol;
-            TIMED(0, &P, P.getReal(P.c, pout, npo, y), "fmi2GetReal", t);
-            TIMED(1, &C, C.setReal(C.c, cin, nci, y), "fmi2SetReal", t);
-            TIMED(2, &C, C.getReal(C.c, cout, nco, u), "fmi2GetReal", t);
-            TIMED(3, &P, P.setReal(P.c, pin, npi, u), "fmi2SetReal", t);
-            r[0] = t;
-            memcpy(r + 1, y, sizeof(double) * npo);
-            memcpy(r + 1 + npo, u, sizeof(double) * nco);
-            rows = k + 1;
-            if (k == K) break;
-            TIMED(4, &P, P.doStep(P.c, t, h, 1), "fmi2DoStep", t);
-            TIMED(5, &C, C.doStep(C.c, t, h, 1), "fmi2DoStep", t);
-        }
-    } else
+    long k = 0, row = 0;
     for (k = 0;; k++) {
-        const double t = t0 + k * h;
-        double *r = rec + (size_t)k * ncol;
-        if (gs) {
-            LCHECK(&P, P.getReal(P.c, pout, npo, y), "fmi2GetReal", t);
-            LCHECK(&C, C.setReal(C.c, cin, nci, y), "fmi2SetReal", t);
-            LCHECK(&C, C.getReal(C.c, cout, nco, u), "fmi2GetReal", t);
-            LCHECK(&P, P.setReal(P.c, pin, npi, u), "fmi2SetReal", t);
-        } else {
-            LCHECK(&P, P.getReal(P.c, pout, npo, y), "fmi2GetReal", t);
-            LCHECK(&C, C.getReal(C.c, cout, nco, u), "fmi2GetReal", t);
-            LCHECK(&C, C.setReal(C.c, cin, nci, y), "fmi2SetReal", t);
-            LCHECK(&P, P.setReal(P.c, pin, npi, u), "fmi2SetReal", t);
+        const double t = t0 + (double)k * h;
+        for (int j = 0; j < nl; j++) {
+            Link *l = &L[j];
+            LCHECK(&F[l->src], F[l->src].getReal(F[l->src].c, l->svr, l->n, l->buf), "fmi2GetReal", t);
+            if (!jacobi) LCHECK(&F[l->dst], F[l->dst].setReal(F[l->dst].c, l->dvr, l->n, l->buf), "fmi2SetReal", t);
         }
-        r[0] = t;
-        memcpy(r + 1, y, sizeof(double) * npo);
-        memcpy(r + 1 + npo, u, sizeof(double) * nco);
-        rows = k + 1;
+        if (k % every == 0 || k == K) {
+            double *rw = tab + (size_t)row * (ncol + 1);
+            rw[0] = t;
+            for (int r = 0; r < nr; r++)
+                LCHECK(&F[R[r].inst], F[R[r].inst].getReal(F[R[r].inst].c, R[r].vr, R[r].n, rw + 1 + R[r].col),
+                       "fmi2GetReal (record)", t);
+            row++;
+        }
+        if (jacobi)
+            for (int j = 0; j < nl; j++) {
+                Link *l = &L[j];
+                LCHECK(&F[l->dst], F[l->dst].setReal(F[l->dst].c, l->dvr, l->n, l->buf), "fmi2SetReal", t);
+            }
         if (k == K) break;
-        LCHECK(&P, P.doStep(P.c, t, h, 1), "fmi2DoStep", t);
-        LCHECK(&C, C.doStep(C.c, t, h, 1), "fmi2DoStep", t);
+        if (pc) {
+            for (int j = 0; j < nl; j++) memcpy(L[j].save, L[j].buf, sizeof(double) * L[j].n);
+            for (int i = 0; i < ni; i++) LCHECK(&F[i], F[i].getState(F[i].c, &F[i].state), "fmi2GetFMUstate", t);
+            for (int i = 0; i < ni; i++) {
+                double a = timed ? now() : 0.0;
+                LCHECK(&F[i], F[i].doStep(F[i].c, t, h, 1), "fmi2DoStep", t);
+                if (timed) F[i].step_s += now() - a, F[i].step_calls++;
+            }
+            for (int j = 0; j < nl; j++) {
+                Link *l = &L[j];
+                LCHECK(&F[l->src], F[l->src].getReal(F[l->src].c, l->svr, l->n, l->buf), "fmi2GetReal", t + h);
+                LCHECK(&F[l->dst], F[l->dst].setReal(F[l->dst].c, l->dvr, l->n, l->buf), "fmi2SetReal", t + h);
+            }
+            for (int i = 0; i < ni; i++) LCHECK(&F[i], F[i].setState(F[i].c, F[i].state), "fmi2SetFMUstate", t);
+            for (int j = 0; j < nl; j++) {
+                Link *l = &L[j];
+                for (size_t e = 0; e < l->n; e++) l->buf[e] = 0.5 * (l->save[e] + l->buf[e]);
+                LCHECK(&F[l->dst], F[l->dst].setReal(F[l->dst].c, l->dvr, l->n, l->buf), "fmi2SetReal", t);
+            }
+        }
+        for (int i = 0; i < ni; i++) {
+            double a = timed ? now() : 0.0;
+            LCHECK(&F[i], F[i].doStep(F[i].c, t, h, 1), "fmi2DoStep", t);
+            if (timed) F[i].step_s += now() - a, F[i].step_calls++;
+        }
     }
 done:;
     double t_loop = now();
-    P.terminate(P.c);
-    C.terminate(C.c);
-    P.freeInstance(P.c);
-    C.freeInstance(C.c);
+    for (int i = 0; i < ni; i++) {
+        if (F[i].state) F[i].freeState(F[i].c, &F[i].state);
+        F[i].terminate(F[i].c);
+        F[i].freeInstance(F[i].c);
+    }
     double toc = now();
-
     if (strcmp(out_file, "-") != 0) {
         FILE *fh = fopen(out_file, "wb");
-        if (!fh || fwrite(rec, sizeof(double), ncol * (size_t)rows, fh) != ncol * (size_t)rows) die("cannot write %s", out_file);
+        size_t nv = (ncol + 1) * (size_t)row;
+        if (!fh || fwrite(tab, sizeof(double), nv, fh) != nv) die("cannot write %s", out_file);
         fclose(fh);
     }
-    free(rec);
-    printf("{\"complete\": %s, \"message\": \"%s\", \"rows\": %ld, \"steps_done\": %ld, ", stop_msg[0] ? "false" : "true",
-           stop_msg, rows, stop_msg[0] ? k : K);
-    printf("\"steps\": %ld, \"ncol\": %zu, \"init_s\": %.9f, \"loop_s\": %.9f, \"total_s\": %.9f, "
-           "\"calls_s\": [%.9f, %.9f, %.9f, %.9f, %.9f, %.9f]}\n", K, ncol, t_init - tic, t_loop - t_init, toc - tic,
-           acc[0], acc[1], acc[2], acc[3], acc[4], acc[5]);
+    free(tab);
+    printf("{\"complete\": %s, \"message\": \"%s\", \"steps\": %ld, \"rows\": %ld, \"ncol\": %zu, \"init_s\": %.9f, "
+           "\"loop_s\": %.9f, \"total_s\": %.9f, \"dostep_s\": [", stop_msg[0] ? "false" : "true", stop_msg,
+           stop_msg[0] ? k : K, row, ncol + 1, t_init - tic, t_loop - t_init, toc - tic);
+    for (int i = 0; i < ni; i++) printf("%s%.9f", i ? ", " : "", F[i].step_s);
+    printf("], \"dostep_calls\": [");
+    for (int i = 0; i < ni; i++) printf("%s%ld", i ? ", " : "", F[i].step_calls);
+    printf("]}\n");
     return 0;
 }
