@@ -73,7 +73,7 @@ def loop_rate(kind: str, q_samples: np.ndarray) -> float:
     fns = arm_dynamics(cfg.arm)
     pa = cfg.arm.parameter_vector()
     c = cfg.controller_cfg(kind)
-    L0 = np.asarray(c.observer_gain) if kind == "proposed" else np.zeros(2)
+    L0 = np.asarray(c.L0) if kind == "proposed" else np.zeros(2)
     kq = np.asarray(c.K1) + (np.asarray(c.Ks) if kind == "proposed" else 0.0)
     lam = 0.0
     for q in q_samples[::50]:

@@ -7,7 +7,7 @@
     [trajectory]     x_d(t): bias, amplitude, frequency, phase, step, step_time (per joint)
     [disturbance]    f(t):   same keys, 2 channels
     [plant]          q0, qd0, substeps
-    [controller]     K1, K2, Ks, gamma, sigma, eta, observer_gain, eps_bar, f_bar, boundary_layer, substeps,
+    [controller]     K1, K2, Ks, gamma, sigma, eta, L0, eps_bar, f_bar, boundary_layer, substeps,
                      discretization ("rk4" | "exponential-euler"), components ({part = false}); and the targets
                      of the derived defaults, bandwidth and observer_bandwidth [1/s] (controllers.derived_defaults)
     [controller.proposed] / [controller.comparison] / [controller.model-based]  per-controller overrides
@@ -45,9 +45,10 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 SECTIONS = {"arm", "robot", "model", "trajectory", "disturbance", "plant", "controller", "network", "experiment"}
-CONTROLLER_KEYS = {"K1", "K2", "Ks", "gamma", "sigma", "eta", "observer_gain", "eps_bar", "f_bar", "boundary_layer", "substeps",
+CONTROLLER_KEYS = {"K1", "K2", "Ks", "gamma", "sigma", "eta", "L0", "eps_bar", "f_bar", "boundary_layer", "substeps",
                    "discretization", "components", "bandwidth", "observer_bandwidth", "velocity_feedback"}
 DERIVATION_KEYS = ("bandwidth", "observer_bandwidth")
+RENAMED_CONTROLLER_KEYS = {"observer_gain": "L0"}  # old key -> the FMU parameter's name, one name for both
 ROBOT_KEYS = {"urdf", "joints", "tip", "base", "gravity", "tip_point"}
 EXPERIMENT_KEYS = {"start_time", "stop_time", "tolerance", "step"}
 DEFAULT_STOP_TIME = 40.0  # the paper's horizon
@@ -245,11 +246,17 @@ def config_from_dict(d: dict, where: str = "config", base_dir: str | None = None
             if not isinstance(val, dict):
                 raise ModelError(f"{where}: controller.{key}", val, "must be a table of overrides")
             for k2 in val:
+                if k2 in RENAMED_CONTROLLER_KEYS:
+                    raise ModelError(f"{where}: controller.{key}.{k2}", val[k2], f"is now called "
+                                     f"{RENAMED_CONTROLLER_KEYS[k2]!r} (the FMU parameter's name)")
                 if k2 not in CONTROLLER_KEYS:
                     raise ModelError(f"{where}: controller.{key}.{k2}", val[k2], f"unknown key; known: {sorted(CONTROLLER_KEYS)}")
             cfg.per_controller[key] = dict(val)
         elif key in CONTROLLER_KEYS:
             cfg.controller[key] = val
+        elif key in RENAMED_CONTROLLER_KEYS:
+            raise ModelError(f"{where}: controller.{key}", val, f"is now called {RENAMED_CONTROLLER_KEYS[key]!r} "
+                             f"(the FMU parameter's name)")
         else:
             raise ModelError(f"{where}: controller.{key}", val, f"unknown key; known: {sorted(CONTROLLER_KEYS | set(KINDS))}")
     if "network" in d:

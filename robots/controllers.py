@@ -61,7 +61,7 @@ class ControllerConfig:
     gamma: tuple = (0.1, 0.1)  # Gamma_i = gamma_i I
     sigma: tuple = (0.2, 0.2)
     eta: float = 10.0
-    observer_gain: tuple = (100.0, 10.0)  # L0 in l(x) = diag(L0) M^-1, paper: diag(0.01, 0.1)^-1
+    L0: tuple = (100.0, 10.0)  # observer gain, l(x) = diag(L0) M^-1; paper: diag(0.01, 0.1)^-1
     eps_bar: tuple = (0.0, 0.0)
     f_bar: tuple = (2.0, 2.5)  # comparison: bound on |f| per channel (paper's f: |f1| <= 2, |f2| <= 2.5)
     boundary_layer: float | tuple = 0.01  # comparison: 0 = sgn(z2); > 0: sat(z2 / boundary_layer) (docs/model.md);
@@ -110,7 +110,7 @@ def validate_controller(c: ControllerConfig) -> None:
     if c.kind not in KINDS:
         raise ModelError("controller", c.kind, f"unknown controller; known: {list(KINDS)}")
     n = arm_n(c.arm)
-    for name in ("K1", "K2", "Ks", "gamma", "observer_gain"):
+    for name in ("K1", "K2", "Ks", "gamma", "L0"):
         _vector(name, getattr(c, name), n)
     for name in ("sigma", "eps_bar"):
         _vector(name, getattr(c, name), n, allow_zero=True)
@@ -136,6 +136,10 @@ def validate_controller(c: ControllerConfig) -> None:
                              "in update equations, which an RK4 step has not")
         if c.components.get("robust", True) is False:
             raise ModelError("velocity_feedback", c.velocity_feedback, "has nothing to do without the robust term")
+        if np.any(bl <= 0):
+            raise ModelError("boundary_layer", c.boundary_layer, "must be > 0 with velocity_feedback = \"implicit\": the "
+                             "implicit form solves for the velocity error inside the layer (use the explicit form "
+                             "for the bare sign)")
     if not isinstance(c.components, dict):
         raise ModelError("components", c.components, "must be a table {part = true/false}")
     for part, on in c.components.items():
@@ -205,7 +209,7 @@ def derived_defaults(arm, q0=None, f_bound=None, nodes: int | None = None, bandw
     J = np.asarray(fns.jacobian(q0, pa), dtype=float)
     bl = np.maximum(0.01, (np.abs(J).T @ np.abs(f_bar)) / K2)
     return {"K1": (30.0,) * n, "K2": tuple(K2), "Ks": (5.0,) * n, "gamma": tuple(gamma), "sigma": tuple(sigma),
-            "observer_gain": tuple(L0), "eps_bar": (0.0,) * n, "f_bar": tuple(float(v) for v in f_bar),
+            "L0": tuple(L0), "eps_bar": (0.0,) * n, "f_bar": tuple(float(v) for v in f_bar),
             "boundary_layer": tuple(float(v) for v in bl), "network": {"layout": "random", "nodes": N, "seed": 0}}
 
 
@@ -230,7 +234,7 @@ def controller_config(kind: str, **overrides) -> ControllerConfig:
         c = replace(c, **derived_defaults(arm, nodes=nodes))
     c = replace(c, **overrides)
     vec = {}
-    for name in ("K1", "K2", "Ks", "gamma", "observer_gain"):
+    for name in ("K1", "K2", "Ks", "gamma", "L0"):
         vec[name] = _vector(name, getattr(c, name), n)
     for name in ("sigma", "eps_bar"):
         vec[name] = _vector(name, getattr(c, name), n, allow_zero=True)
@@ -327,12 +331,13 @@ def controller_model(cfg: ControllerConfig, name: str | None = None) -> Model:
     if kind != "comparison":
         Ks = m.parameter("Ks", cfg.Ks, unit="1/s", min=0.0, tunable=True,
                          description="Ks (diagonal): sliding-surface gain in alpha = -K1 z1 - Ks S1 + xd'")
-    if network:
+    if network and learning:  # frozen weights have no adaptive law, so no gains of one
         gam_ = m.parameter("gamma", cfg.gamma, min=0.0, tunable=True, description="adaptation gains, Gamma_i = gamma_i I (eq. 18)")
         sig_ = m.parameter("sigma", cfg.sigma, min=0.0, tunable=True, description="sigma-modification leakage sigma_i (eq. 18)")
+    if network:
         eta = m.parameter("eta", cfg.eta, min=0.0, tunable=True, description="width of the Gaussian RBF nodes (eq. 3)")
     if observer:
-        L0 = m.parameter("L0", cfg.observer_gain, min=0.0, tunable=True,
+        L0 = m.parameter("L0", cfg.L0, min=0.0, tunable=True,
                          description="observer gain l(x) = diag(L0) M(x1)^-1 (paper: diag(0.01, 0.1)^-1)")
         eps_bar = m.parameter("eps_bar", cfg.eps_bar, unit="N.m", min=0.0, tunable=True,
                               description="approximation-error bound added in the observer (eqs. 20, 23)")
@@ -416,7 +421,8 @@ def controller_model(cfg: ControllerConfig, name: str | None = None) -> Model:
             z2_prev = m.state("z2_prev", z2, unit="rad/s", description="z2 at the previous sample")
             zv_prev = m.state("zv_prev", z2, unit="rad/s",
                               description="the implicit velocity error at the previous sample")
-            zv, sgn = implicit_velocity_feedback(z2, z2_prev, zv_prev, h_prev, M, K2, g, bl, n)
+            # bl is tunable: a 0 set at run time is taken as a 1e-12 rad/s layer (the bare sign's limit), not 0/0
+            zv, sgn = implicit_velocity_feedback(z2, z2_prev, zv_prev, h_prev, M, K2, g, ca.fmax(bl, 1e-12), n)
             tau = -z1 - K2 * zv - sgn * g
         else:
             tau = -z1 - K2 * z2

@@ -213,6 +213,25 @@ def test_bad_controller_settings_fail_naming_the_field(kw, field):
     assert e.value.field == field
 
 
+def test_observer_gain_has_one_name_in_config_and_fmu():
+    """The build key is the FMU parameter's name, L0; the old key names its successor; the implicit velocity
+    feedback refuses the bare sign (it solves inside the boundary layer)."""
+    from robofmu.robots.config import config_from_dict
+
+    cfg = config_from_dict({"controller": {"L0": [50.0, 5.0]}})
+    b = cfg.controller_block("proposed")
+    assert np.array_equal(b.p0()[b.pslices()["L0"]], [50.0, 5.0])
+    for d, key in (({"controller": {"observer_gain": [50.0, 5.0]}}, "controller.observer_gain"),
+                   ({"controller": {"proposed": {"observer_gain": [50.0, 5.0]}}}, "controller.proposed.observer_gain")):
+        with pytest.raises(ModelError, match="is now called 'L0'") as e:
+            config_from_dict(d, where="b.toml")
+        assert e.value.field == f"b.toml: {key}"
+    with pytest.raises(ModelError, match="must be > 0 with velocity_feedback") as e:
+        controller_config("comparison", discretization="exponential-euler", velocity_feedback="implicit",
+                          boundary_layer=0.0)
+    assert e.value.field == "boundary_layer"
+
+
 def test_unknown_controller_and_wrong_sized_parameter():
     with pytest.raises(ModelError, match="unknown controller"):
         controller_config("pid")

@@ -283,7 +283,7 @@ def test_derived_gains_put_the_fastest_rate_at_the_target_bandwidth():
         c = cfg.controller_cfg("proposed")
         fn = cfg.arm.functions()
         Minv = np.linalg.inv(np.asarray(fn.mass_matrix(cfg.q0(), np.zeros(0))))
-        for gain, target in ((c.K2, bw), (c.observer_gain, obw)):
+        for gain, target in ((c.K2, bw), (c.L0, obw)):
             ev = np.linalg.eigvals(np.diag(gain) @ Minv)
             assert abs(np.max(ev.real) - target) < 1e-9 * target, (name, ev)
             assert np.all(ev.real > 0)
@@ -295,7 +295,7 @@ def test_derived_gains_put_the_fastest_rate_at_the_target_bandwidth():
     paper = config_from_dict({})
     for kind in ("proposed", "comparison"):
         c = paper.controller_cfg(kind)
-        assert (c.K1, c.K2, c.Ks, c.gamma, c.sigma, c.observer_gain, c.f_bar, c.boundary_layer, c.network) == \
+        assert (c.K1, c.K2, c.Ks, c.gamma, c.sigma, c.L0, c.f_bar, c.boundary_layer, c.network) == \
                ((30.0, 30.0), (30.0, 30.0), (5.0, 5.0), (0.1, 0.1), (0.2, 0.2), (100.0, 10.0), (2.0, 2.5), 0.01, None)
 
 
