@@ -268,13 +268,22 @@ class SpectralRadius:
     def __init__(self, smap: StepMap, P, t0: float = 0.0, growth: float = 0.0):
         self.smap, self.P, self.t0, self.growth = smap, np.asarray(P, dtype=float), t0, max(0.0, float(growth))
         self.Z0 = operating_state(smap, self.P, t0)
+        # A sampled block (options["sampled"]: a digital controller) keeps memory of its previous sample
+        # (e.g. the comparison controller's implicit velocity feedback: z2, zv and h of the last sample);
+        # at t0 that memory is still empty and the block acts as its continuous law.  Its map is then
+        # linearized one sample later, at Z1 = step(t0, h, Z0), where the memory holds that sample.
+        self.warm = any(b.options.get("sampled") for b in smap.comp.blocks.values())
         self.blocks = _components(smap.jac.sparsity_out(0))
         groups = weight_groups(smap.comp, smap.nz)
         self.groups = [[np.searchsorted(b, g) for g in groups if np.isin(g, b).all()] for b in self.blocks]
         self.evaluations = 0
 
     def eigenvalues(self, h: float) -> list[np.ndarray]:
-        J = np.asarray(self.smap.jac(self.t0, h, self.Z0, self.P))
+        if self.warm:
+            Z1 = np.asarray(self.smap.fn(self.t0, h, self.Z0, self.P)).ravel()
+            J = np.asarray(self.smap.jac(self.t0 + h, h, Z1, self.P))
+        else:
+            J = np.asarray(self.smap.jac(self.t0, h, self.Z0, self.P))
         self.evaluations += 1
         with one_blas_thread():
             return [reduced_eigenvalues(J[np.ix_(b, b)], g) if b.size > 1 else J[b, b].ravel()
@@ -445,8 +454,7 @@ def _cache_dir() -> str:
     return os.path.join(os.path.dirname(default_cache_dir()), "stability")
 
 
-def _cached(what: dict, compute):
-    """compute() once per `what` (with robofmu's sources) and machine: JSON files beside the FMU cache."""
+def _cache_path(what: dict) -> str:
     import hashlib
     import json
     import os
@@ -454,7 +462,15 @@ def _cached(what: dict, compute):
     from ..cosim.fmucache import _source_hash
 
     key = hashlib.sha256((json.dumps(what, sort_keys=True, default=float) + _source_hash()).encode()).hexdigest()[:20]
-    path = os.path.join(_cache_dir(), key + ".json")
+    return os.path.join(_cache_dir(), key + ".json")
+
+
+def _cached(what: dict, compute):
+    """compute() once per `what` (with robofmu's sources) and machine: JSON files beside the FMU cache."""
+    import json
+    import os
+
+    path = _cache_path(what)
     try:
         with open(path, encoding="utf-8") as fh:
             return json.load(fh)
@@ -472,6 +488,39 @@ def _cached(what: dict, compute):
 LOOP_KINDS = ("proposed", "comparison")
 
 
+def _loop_what(cfg, build: dict, kind: str, ordering: str, t0: float, starts: dict | None) -> dict:
+    starts = {r: dict(v) for r, v in (starts or {}).items() if v}
+    return {"loop": kind, "build": build, "urdf": _urdf_digest(cfg), "starts": starts, "ordering": ordering,
+            "t0": t0, "safety": SAFETY}
+
+
+def _loop_job(args) -> dict:
+    """loop_analysis in a worker process (build_report); the result is also written to the disk cache."""
+    return loop_analysis(*args)
+
+
+def _loop_analyses(build: dict, kinds, ordering: str, t0: float, where: str, base_dir: str | None) -> dict:
+    """{kind: loop_analysis(...)}: the loops not cached yet are analysed side by side in forked worker
+    processes (two cores halve a cold build's analysis; each loop is independent), the others read."""
+    import multiprocessing as mp
+    import os
+
+    from .config import config_from_dict
+
+    cfg = config_from_dict(build, where=where, base_dir=base_dir)
+    todo = [k for k in kinds if not os.path.exists(_cache_path(_loop_what(cfg, build, k, ordering, t0, None)))]
+    jobs = min(len(todo), os.cpu_count() or 1)
+    if jobs > 1 and not mp.current_process().daemon and hasattr(os, "fork"):
+        from concurrent.futures import ProcessPoolExecutor
+
+        try:
+            with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("fork")) as ex:
+                list(ex.map(_loop_job, [(build, k, ordering, t0, None, where, base_dir) for k in todo]))
+        except Exception:  # noqa: BLE001 - a worker that failed is redone below, where its error is raised
+            pass
+    return {kind: loop_analysis(build, kind, ordering, t0, where=where, base_dir=base_dir) for kind in kinds}
+
+
 def loop_analysis(build: dict, kind: str, ordering: str = "jacobi", t0: float = 0.0, starts: dict | None = None,
                   where: str = "build", base_dir: str | None = None) -> dict:
     """StepReport.as_json() of the paper loop trajectory -> `kind` <-> plant <- disturbance of a build table,
@@ -480,9 +529,7 @@ def loop_analysis(build: dict, kind: str, ordering: str = "jacobi", t0: float = 
     from .reference import paper_loop
 
     cfg = config_from_dict(build, where=where, base_dir=base_dir)
-    starts = {r: dict(v) for r, v in (starts or {}).items() if v}
-    what = {"loop": kind, "build": build, "urdf": _urdf_digest(cfg), "starts": starts, "ordering": ordering,
-            "t0": t0, "safety": SAFETY}
+    what = _loop_what(cfg, build, kind, ordering, t0, starts)
 
     def compute():
         cl = paper_loop(cfg, kind, starts)
@@ -503,8 +550,7 @@ def build_report(build: dict, where: str = "build", base_dir: str | None = None,
 
     cfg = config_from_dict(build, where=where, base_dir=base_dir)
     e = cfg.default_experiment()
-    data = {"kinds": {kind: loop_analysis(build, kind, "jacobi", e["start_time"], where=where, base_dir=base_dir)
-                      for kind in kinds}}
+    data = {"kinds": _loop_analyses(build, kinds, "jacobi", e["start_time"], where, base_dir)}
     limit = min(r["limits_s"]["jacobi"] for r in data["kinds"].values())
     h = suggested_step(limit)
     data["jacobi_limit_s"] = limit
@@ -677,7 +723,8 @@ def check_step(scenario, mds: dict | None = None) -> list[str]:
                     return analyse(comp, comp.params_with(pover), (sc.ordering,), t0=sc.start_time).as_json()
 
                 rep = _cached(what, compute)
-        except (ModelError, RuntimeError) as e:
+        except (ModelError, RuntimeError, ArithmeticError, ValueError, np.linalg.LinAlgError) as e:
+            # e.g. a bare sign (boundary_layer = 0) has no finite Jacobian: nothing to linearize
             warnings.append(f"{sc.path}: the step of the loop {' + '.join(group)} could not be checked: {e}")
             continue
         limit = rep["limits_s"][sc.ordering]
