@@ -24,9 +24,17 @@ def _style(label, i):
     return STYLE.get(label, (f"C{i}", "-"))
 
 
-def _subplots(*args, **kw):
-    fig = new_figure(figsize=kw.pop("figsize", (8, 5)), layout="constrained")
-    axs = fig.subplots(*args, **kw)
+def _subplots(rows=1, cols=1, **kw):
+    """Figure and axes with margins fixed in inches: matplotlib's constrained layout measured every text
+    box and took 60 % of the drawing time of these figures."""
+    w, h = kw.pop("figsize", (8, 5))
+    fig = new_figure(figsize=(w, h))
+    axs = fig.subplots(rows, cols, **kw)
+    top, bottom, left, right, gap, wgap = 0.62, 0.55, 0.95, 0.2, 0.6, 0.85  # inches (two title lines)
+    ah = max(0.3, (h - top - bottom - (rows - 1) * gap) / rows)
+    aw = max(0.3, (w - left - right - (cols - 1) * wgap) / cols)
+    fig.subplots_adjust(left=left / w, right=1 - right / w, top=1 - top / h, bottom=bottom / h,
+                        hspace=gap / ah, wspace=wgap / aw)
     return fig, axs
 
 
@@ -219,6 +227,9 @@ def _parallel(runs, out_dir, jobs):
     """Draw the figures in `jobs` forked processes (the signals are shared copy-on-write); the parent
     draws its share too, and returns every path in figure order."""
     import multiprocessing as mp
+
+    import matplotlib.backends.backend_agg  # noqa: F401 - imported once here, inherited by the forks (0.6 s each)
+    import matplotlib.figure  # noqa: F401
 
     ctx = mp.get_context("fork")
     procs = [ctx.Process(target=_draw_share, args=(runs, out_dir, jobs, k)) for k in range(1, jobs)]
