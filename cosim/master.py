@@ -652,7 +652,7 @@ class Master:
         insts = list(self.inst.values())
         states = []
         row = 0
-        k = 0
+        k = self._k = 0
         message, complete, interrupted = "", True, False
         self._setup = None
         setup_failed = None
@@ -678,7 +678,7 @@ class Master:
             setup_failed = self._setup
         except KeyboardInterrupt:
             complete, interrupted, message = False, True, "interrupted (Ctrl-C)"
-            row = int(rows[0])
+            k, row = self._k, int(rows[0])
         finally:
             bar.close()
             final = self._read_final()
@@ -840,6 +840,7 @@ class Master:
                   1 if self.input_derivatives else 0, out)
             k, row = out.k, out.row
             rows[0] = row
+            self._k = k
             if out.kind != cstep.OK:
                 return k, row, self._compiled_failure(out, links, insts, t0 + k * h)
             bar.update(min(k, K))

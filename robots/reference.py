@@ -123,6 +123,36 @@ def output_grid(t_end: float, dt_out: float) -> np.ndarray:
     return np.arange(k + 1) * dt_out
 
 
+class _SigintSeen:
+    """Ctrl-C during CVODES: the first one is recorded and honoured at the end of the running piece (about
+    1.5 s of CPU for 10 s of the paper loop); raising it inside CasADi would surface as a solver failure
+    (CV_RHSFUNC_FAIL) or a SystemError from CasADi's C++ layer.  A second Ctrl-C raises at once.  Main
+    thread only (elsewhere Python allows no handler, and Ctrl-C keeps Python's default)."""
+
+    def __enter__(self):
+        import signal
+        import threading
+
+        self.seen, self.old = False, None
+        if threading.current_thread() is threading.main_thread():
+            self.old = signal.getsignal(signal.SIGINT)
+
+            def on_sigint(signum, frame):
+                if self.seen:
+                    signal.default_int_handler(signum, frame)
+                self.seen = True
+
+            signal.signal(signal.SIGINT, on_sigint)
+        return self
+
+    def __exit__(self, *exc):
+        import signal
+
+        if self.old is not None:
+            signal.signal(signal.SIGINT, self.old)
+        return False
+
+
 def simulate_cvodes(cl: ClosedLoop, t_end: float = 40.0, dt_out: float = 1e-3, rtol: float = 1e-10,
                     atol: float = 1e-12, max_steps: int = 10**8, chunk: float = 10.0) -> Trajectory:
     """CVODES (BDF + Newton with dense LU) on the expanded (SX) right-hand side.
@@ -141,23 +171,32 @@ def simulate_cvodes(cl: ClosedLoop, t_end: float = 40.0, dt_out: float = 1e-3, r
     x0 = cl.x0()
     rows, stats, done, message, complete = [x0[None, :]], {}, 0, "", True
     x = x0
+    sigint = _SigintSeen()
     try:
-        while done < grid.size - 1:
-            stop = min(grid.size - 1, done + per)
-            integ = ca.integrator("reference", "cvodes", {"x": X, "t": t, "p": P, "ode": rhs}, float(grid[done]),
-                                  grid[done + 1: stop + 1], opts)
-            res = integ(x0=x, p=cl.P)
-            xs = np.asarray(res["xf"]).T
-            rows.append(xs)
-            x = xs[-1]
-            for k, v in integ.stats().items():
-                if k in ("nsteps", "nfevals", "netfails", "nniters"):
-                    stats[k] = stats.get(k, 0) + v
-            done = stop
+        with sigint:
+            while done < grid.size - 1:
+                stop = min(grid.size - 1, done + per)
+                integ = ca.integrator("reference", "cvodes", {"x": X, "t": t, "p": P, "ode": rhs}, float(grid[done]),
+                                      grid[done + 1: stop + 1], opts)
+                res = integ(x0=x, p=cl.P)
+                xs = np.asarray(res["xf"]).T
+                rows.append(xs)
+                x = xs[-1]
+                for k, v in integ.stats().items():
+                    if k in ("nsteps", "nfevals", "netfails", "nniters"):
+                        stats[k] = stats.get(k, 0) + v
+                done = stop
+                if sigint.seen:
+                    raise KeyboardInterrupt
     except KeyboardInterrupt:
         complete, message = False, f"interrupted (Ctrl-C) at t = {grid[done]:g} s"
-    except RuntimeError as e:  # the solver gave up (too many steps, convergence failures)
-        complete, message = False, f"CVODES failed after t = {grid[done]:g} s: {str(e).splitlines()[-1][:200]}"
+    except Exception as e:  # the solver gave up (too many steps, convergence failures), or a 2nd Ctrl-C in CasADi
+        if sigint.seen:
+            complete, message = False, f"interrupted (Ctrl-C) at t = {grid[done]:g} s"
+        elif isinstance(e, RuntimeError):
+            complete, message = False, f"CVODES failed after t = {grid[done]:g} s: {str(e).splitlines()[-1][:200]}"
+        else:
+            raise
     Xs = np.vstack(rows)
     return Trajectory(grid[: Xs.shape[0]], Xs, f"cvodes(rtol={rtol:g}, atol={atol:g})", stats, complete, message)
 

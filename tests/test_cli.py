@@ -14,6 +14,8 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PAPER = os.path.join(ROOT, "scenarios", "paper.toml")
+# 2e-4 s steps with RK4 controllers: a run that lasts seconds (paper.toml's 1 kHz run is over in 0.5 s)
+PAPER_CONTINUOUS = os.path.join(ROOT, "scenarios", "paper_continuous.toml")
 PID = os.path.join(ROOT, "examples", "dc_motor_pid.toml")
 
 
@@ -36,7 +38,8 @@ def cache(tmp_path_factory):
 
 def test_ctrl_c_during_run_keeps_partial_results_marked(tmp_path, cache):
     out = tmp_path / "out"
-    p = subprocess.Popen([sys.executable, "-m", "robofmu.cosim.cli", "run", PAPER, "--out", str(out), "--no-plots"],
+    p = subprocess.Popen([sys.executable, "-m", "robofmu.cosim.cli", "run", PAPER_CONTINUOUS, "--out", str(out),
+                          "--no-plots"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
                          env={**os.environ, "ROBOFMU_CACHE": cache})
     deadline = time.time() + 120
@@ -47,13 +50,15 @@ def test_ctrl_c_during_run_keeps_partial_results_marked(tmp_path, cache):
         except (OSError, ValueError):
             pass
         time.sleep(0.05)
-    time.sleep(1.5)
+    time.sleep(1.0)
     os.killpg(p.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole foreground group
     stdout, stderr = p.communicate(timeout=120)
     assert p.returncode == 130, (p.returncode, stderr[-2000:])
     assert "Traceback" not in stderr
     s = json.loads((out / "summary.json").read_text())
     assert s["status"] == "interrupted" and "interrupted" in s["message"] and 0 < s["t_last"] < 40.0
+    # the message counts the steps that were done, as far as the rows recorded go
+    assert 0 < s["steps"] and abs(s["steps"] * s["step"] - s["t_last"]) <= s["output_interval"] + 1e-9, s
     from robofmu.cosim.results import read_results
 
     t = read_results(str(out / "results.parquet"))
@@ -63,9 +68,11 @@ def test_ctrl_c_during_run_keeps_partial_results_marked(tmp_path, cache):
 def test_ctrl_c_during_reference_keeps_what_was_computed(tmp_path):
     out = tmp_path / "ref"
     p = subprocess.Popen([sys.executable, "-m", "robofmu.cosim.cli", "reference", "--controller", "proposed",
-                          "--out", str(out), "--no-plots", "--t-end", "40"], stdout=subprocess.PIPE,
+                          "--out", str(out), "--no-plots", "--t-end", "400"], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True, start_new_session=True)
-    time.sleep(12.0)  # building the loop takes a few seconds, then CVODES works through 10 s pieces
+    # building the loop takes a few seconds, then CVODES works through 10 s pieces (about 1.5 s each):
+    # 400 s last a minute, so the interrupt lands inside the integration (at about t = 20-40 s)
+    time.sleep(8.0)
     os.killpg(p.pid, signal.SIGINT)
     stdout, stderr = p.communicate(timeout=120)
     assert p.returncode == 130, (p.returncode, stdout, stderr[-2000:])
