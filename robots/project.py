@@ -334,7 +334,9 @@ def verify_all(out_dir: str, config_path: str | None = None, n_random: int = 5, 
 
     config_path: use this TOML file instead of the recorded configuration.  h: the verification step
     (default 1 ms, whatever the DefaultExperiment says).  A GUID different from build.json's, or a
-    missing FMU, is reported as a failure of that FMU.  Extra keywords go to verify_fmu.
+    missing FMU, is reported as a failure of that FMU.  Every other .fmu in out_dir is verified too, against
+    the model its modelIdentifier names (a copy of plant.fmu against the plant), or reported as a failure
+    that says why it cannot be verified.  Extra keywords go to verify_fmu.
     """
     from fmpy import read_model_description
 
@@ -378,6 +380,33 @@ def verify_all(out_dir: str, config_path: str | None = None, n_random: int = 5, 
                              seed=seed, duration=duration, h=step, rtol=kw.get("rtol", 1e-12), floor=kw.get("floor", 1e-6))
             r.failures.append(str(e))
             reports.append(r)
+    # every other .fmu in the folder: verified against the declaration its modelIdentifier names, or
+    # reported as not verifiable (a file nobody checked must not pass as verified)
+    listed = {os.path.abspath(os.path.join(out_dir, e.get("file", st + ".fmu"))) for st, e in data["fmus"].items()}
+    for name in sorted(os.listdir(out_dir)):
+        fmu_path = os.path.join(out_dir, name)
+        if not name.endswith(".fmu") or not os.path.isfile(fmu_path) or os.path.abspath(fmu_path) in listed:
+            continue
+        try:
+            ident = read_model_description(fmu_path).coSimulation.modelIdentifier
+        except Exception as e:  # noqa: BLE001 - any unreadable file is reported, not raised
+            ident, err = None, f"{fmu_path} is not listed in {BUILD_JSON} and cannot be read: {e}"
+        else:
+            err = None if ident in blocks else (
+                f"{fmu_path} is not listed in {BUILD_JSON} and its model {ident!r} is none of this build's "
+                f"({', '.join(blocks)}): it cannot be verified here")
+        if err is None:
+            try:
+                reports.append(verify_fmu(blocks[ident], fmu_path, n_random=n_random, seed=seed, duration=duration,
+                                          h=step, **kw))
+                continue
+            except VerifyError as e:
+                err = str(e)
+        r = VerifyReport(fmu_path=fmu_path, model_identifier=ident or name[:-4], block_name=ident or "-",
+                         n_random=n_random, seed=seed, duration=duration, h=step, rtol=kw.get("rtol", 1e-12),
+                         floor=kw.get("floor", 1e-6))
+        r.failures.append(err)
+        reports.append(r)
     return reports
 
 

@@ -13,6 +13,7 @@ import os
 import shutil
 import subprocess
 import sys
+import zipfile
 
 import pytest
 
@@ -233,14 +234,36 @@ def test_verify_all_reports_stale_guid(paper, tmp_path):
     from robofmu.robots.project import BUILD_JSON, read_build_json, verify_all
 
     out = paper[0]
-    for f in os.listdir(out):
+    for f in ("plant.fmu", BUILD_JSON):
         shutil.copyfile(os.path.join(out, f), tmp_path / f)
     data = read_build_json(str(tmp_path))
     data["fmus"]["plant"]["guid"] = "{00000000-0000-5000-8000-000000000000}"
     data["fmus"] = {"plant": data["fmus"]["plant"]}
     (tmp_path / BUILD_JSON).write_text(json.dumps(data))
-    reps = verify_all(str(tmp_path))
-    assert len(reps) == 1 and not reps[0].ok and "GUID" in reps[0].failures[0]
+    # files build.json does not list: a faithful copy, a copy with a changed default, junk, a foreign model
+    shutil.copyfile(os.path.join(out, "plant.fmu"), tmp_path / "plant_copy.fmu")
+    with zipfile.ZipFile(os.path.join(out, "plant.fmu")) as zi, \
+            zipfile.ZipFile(tmp_path / "plant_tampered.fmu", "w", zipfile.ZIP_DEFLATED) as zo:
+        for info in zi.infolist():
+            data_ = zi.read(info.filename)
+            if info.filename == "modelDescription.xml":
+                txt = data_.decode()
+                i = txt.index('name="m[1]"')
+                j = txt.index('start="', i) + len('start="')
+                k = txt.index('"', j)
+                assert float(txt[j:k]) == 2.0
+                data_ = (txt[:j] + "2.1" + txt[k:]).encode()  # m[1] = 2 -> 2.1 in the XML only
+            zo.writestr(info, data_)
+    (tmp_path / "junk.fmu").write_text("not an FMU")
+    shutil.copyfile(os.path.join(out, "trajectory.fmu"), tmp_path / "trajectory_other.fmu")
+    reps = {os.path.basename(r.fmu_path): r for r in verify_all(str(tmp_path))}
+    assert set(reps) == {"plant.fmu", "plant_copy.fmu", "plant_tampered.fmu", "junk.fmu", "trajectory_other.fmu"}
+    assert not reps["plant.fmu"].ok and "GUID" in reps["plant.fmu"].failures[0]
+    assert reps["plant_copy.fmu"].ok and reps["trajectory_other.fmu"].ok, reps["plant_copy.fmu"].failures
+    from robofmu.fmu.verify import format_report
+
+    assert not reps["plant_tampered.fmu"].ok and "m[1] at modelDescription.xml start" in format_report(reps["plant_tampered.fmu"])
+    assert not reps["junk.fmu"].ok and "not listed" in reps["junk.fmu"].failures[0]
 
 
 def test_fmpy_validation(paper):
