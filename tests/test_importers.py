@@ -197,26 +197,38 @@ def default_case(tmp_path_factory, fmucache):
     return ssp, s
 
 
+# 40 s at the FMUs' 1e-4 s step take 14 s in libcosim, 71 s in ecos and 300 s in fmpy.ssp (a Python loop) here
+# (bench/importers_default_step.py), so the suite runs ecos and fmpy.ssp over the first 8 s (steady-state window
+# [6, 8] s); ROBOFMU_FULL_IMPORTERS=1 runs all three over 40 s (docs/other_tools.md has the numbers).
+_SHORT = None if os.environ.get("ROBOFMU_FULL_IMPORTERS") else 8.0
+DEFAULT_STEP_HORIZON = {"ecos": _SHORT, "fmpy-ssp": _SHORT}
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("tool", TOOLS)
 def test_each_tool_runs_the_paper_scenario_with_the_fmus_default_step(tool, default_case, paper_runs):
     """The issue's goal: 40 s with only the FMUs' declared DefaultExperiment (stepSize), no Discard, and
-    the steady-state error max|z1| over [30, 40] s within 2x of the monolithic reference's."""
-    from robofmu.robots.reference import summary_metrics
+    the steady-state error max|z1| over [30, 40] s (the last quarter of the horizon) within 2x of the
+    monolithic reference's over the same window."""
+    from robofmu.robots.reference import metric_windows, summary_metrics
 
     need(tool)
     ssp, s = default_case
     h = s.step_osp
     assert h == next(iter(set(s.fmu_steps.values())))  # the archive's step is what the FMUs declare
+    stop = DEFAULT_STEP_HORIZON.get(tool)
     try:
-        res = run_importer(tool, ssp, variables=[f"{c}.z1" for c in LOOPS], timeout=600)
+        res = run_importer(tool, ssp, stop_time=stop, variables=[f"{c}.z1" for c in LOOPS], timeout=1800)
     except ImporterError as e:
-        pytest.fail(f"{tool} at the FMUs' default step h = {h:g} s did not complete the 40 s: {e.message}\n"
+        pytest.fail(f"{tool} at the FMUs' default step h = {h:g} s did not complete the run: {e.message}\n"
                     + "\n".join(e.output.strip().splitlines()[-5:]))
+    assert abs(res.time[-1] - (stop or 40.0)) < h / 2, res.time[-1]
     # ecos carries on after an fmi2Discard without a word: a diverged run shows only in its values
     assert res.blowup is None, f"{tool} at h = {h:g} s diverged: {res.notes}"
+    windows = metric_windows(0.0, stop or 40.0)
     for c in LOOPS:
-        ref = summary_metrics(paper_runs[c][2])["max_abs_z1_ss"]
+        ref = summary_metrics(paper_runs[c][2], windows=windows)["max_abs_z1_ss"]
         got = steady_state_error(res, c)
         ratio = max(g / r for g, r in zip(got, ref))
-        assert ratio <= 2.0, f"{tool} {c} at h = {h:g} s: max|z1| over [30, 40] s = {got}, reference {ref} ({ratio:.3g}x)"
+        assert ratio <= 2.0, (f"{tool} {c} at h = {h:g} s: max|z1| over {windows['steady_state']} s = {got}, "
+                              f"reference {ref} ({ratio:.3g}x)")

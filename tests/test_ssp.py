@@ -84,7 +84,7 @@ def test_paper_scenario_exports_valid_ssp(tmp_path, cache):
     ex = doc.find("ssd:DefaultExperiment", SSD_NS)
     assert (float(ex.get("startTime")), float(ex.get("stopTime"))) == (0.0, 40.0)
     algo = doc.find(".//osp:Algorithm/osp:FixedStepAlgorithm", SSD_NS)
-    assert float(algo.get("baseStepSize")) == 2e-4 and algo.get("numWorkerThreads") == "0"
+    assert float(algo.get("baseStepSize")) == parse_scenario(PAPER).step and algo.get("numWorkerThreads") == "0"
     # the paper scenario sets no start values: no parameter bindings
     assert doc.find(".//ssd:ParameterBinding", SSD_NS) is None
     # the same scenario and FMUs give the same archive, byte for byte
@@ -164,12 +164,14 @@ def test_bad_output_name_fails_before_building(tmp_path):
 
 def test_round_trip_is_bit_for_bit(tmp_path, cache):
     """Export the paper scenario (0.1 s), import it, run it: the same table, bit for bit, as the TOML
-    run (gauss-seidel-pc, output interval, record all from robofmu's annotation); also through
+    run (ordering, output interval, record all from robofmu's annotation); also through
     `robofmu run FILE.ssp --out DIR`."""
     scen = variant(tmp_path, stop_time=0.1)
     ssp = export_ssp(scen, str(tmp_path / "paper.ssp"), fmu_cache_dir=cache)
     sc = parse_scenario(ssp)  # dispatches to import_ssp
-    assert (sc.step, sc.ordering, sc.output_interval, sc.stop_time) == (2e-4, "gauss-seidel-pc", 1e-3, 0.1)
+    toml = parse_scenario(scen)
+    assert (sc.step, sc.ordering, sc.output_interval, sc.stop_time) == \
+        (toml.step, toml.ordering, toml.output_interval, 0.1)
     assert list(sc.instances) == ["trajectory", "disturbance", "plant_proposed", "proposed", "plant_comparison",
                                   "comparison"]
     a = run(scen, str(tmp_path / "toml"), cache, progress=False, quiet=True, plots=False)
