@@ -241,11 +241,9 @@ def simulate_rk4(cl: ClosedLoop, h: float, t_end: float = 40.0, dt_out: float = 
 
 def _eval_map(f: ca.Function, *cols):
     """Evaluate f column-wise over samples (each arg: (K, m) array or a constant vector)."""
-    K = max(c.shape[0] for c in cols if isinstance(c, np.ndarray) and c.ndim == 2)
-    fm = f.map(K)
-    args = [c.T if (isinstance(c, np.ndarray) and c.ndim == 2) else c for c in cols]
-    out = fm(*args)
-    return np.asarray(out).T
+    from ..codegen.compose import map_eval
+
+    return map_eval(f, *(np.asarray(c, dtype=float) for c in cols))[0]
 
 
 def closed_loop_signals(cl: ClosedLoop, traj: Trajectory) -> dict[str, np.ndarray]:

@@ -276,3 +276,27 @@ def test_loader_errors_name_the_file(tmp_path):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "Traceback" not in r.stderr and "kgm2" in r.stderr
     assert not (tmp_path / "o").exists()
+
+
+def test_map_eval_equals_per_sample_calls():
+    """The zero-copy batch evaluation used for results' signal columns against one call per sample,
+    with per-sample and shared arguments, several outputs, and a sparse signature (the DM fallback)."""
+    from robofmu.codegen.compose import map_eval
+
+    x, p = ca.SX.sym("x", 3), ca.SX.sym("p", 2)
+    f = ca.Function("f", [x, p], [ca.vertcat(ca.sin(x[0]) * p[0], x[1] * x[2] + p[1]), ca.dot(x, x) * p[1]])
+    rng = np.random.default_rng(1)
+    X, P = rng.normal(size=(50, 3)), rng.normal(size=2)
+    y0, y1 = map_eval(f, X, P)
+    ref = [[np.asarray(v, dtype=float).ravel() for v in f(X[k], P)] for k in range(50)]
+    assert y0.shape == (50, 2) and y1.shape == (50, 1)
+    assert np.array_equal(y0, np.array([r[0] for r in ref])) and np.array_equal(y1, np.array([r[1] for r in ref]))
+    Ps = rng.normal(size=(50, 2))  # both per sample
+    assert np.array_equal(map_eval(f, X, Ps)[0], np.array([np.asarray(f(X[k], Ps[k])[0]).ravel() for k in range(50)]))
+    g = ca.Function("g", [x], [ca.vertcat(x[0], ca.SX(1, 1), x[2])])  # a structural zero: sparse
+    assert not g.sparsity_out(0).is_dense()
+    assert np.array_equal(map_eval(g, X)[0], np.c_[X[:, 0], np.zeros(50), X[:, 2]])
+    with pytest.raises(ValueError, match="one row count"):
+        map_eval(f, X, rng.normal(size=(49, 2)))
+    with pytest.raises(ValueError, match="argument i1 has 3 values, expected 2"):
+        map_eval(f, X, np.ones(3))
