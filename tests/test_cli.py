@@ -14,8 +14,6 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PAPER = os.path.join(ROOT, "scenarios", "paper.toml")
-# 2e-4 s steps with RK4 controllers: a run that lasts seconds (paper.toml's 1 kHz run is over in 0.5 s)
-PAPER_CONTINUOUS = os.path.join(ROOT, "scenarios", "paper_continuous.toml")
 PID = os.path.join(ROOT, "examples", "dc_motor_pid.toml")
 
 
@@ -38,8 +36,10 @@ def cache(tmp_path_factory):
 
 def test_ctrl_c_during_run_keeps_partial_results_marked(tmp_path, cache):
     out = tmp_path / "out"
-    p = subprocess.Popen([sys.executable, "-m", "robofmu.cosim.cli", "run", PAPER_CONTINUOUS, "--out", str(out),
-                          "--no-plots"],
+    # paper.toml's 40 s at 1 kHz are over in about 0.5 s once loaded: 2000 s last long enough to be interrupted
+    # ("running" is written before the FMUs are loaded, hence the 3 s wait after it)
+    p = subprocess.Popen([sys.executable, "-m", "robofmu.cosim.cli", "run", PAPER, "--out", str(out), "--no-plots",
+                          "--stop-time", "2000"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
                          env={**os.environ, "ROBOFMU_CACHE": cache})
     deadline = time.time() + 120
@@ -50,19 +50,19 @@ def test_ctrl_c_during_run_keeps_partial_results_marked(tmp_path, cache):
         except (OSError, ValueError):
             pass
         time.sleep(0.05)
-    time.sleep(1.0)
+    time.sleep(3.0)
     os.killpg(p.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole foreground group
     stdout, stderr = p.communicate(timeout=120)
     assert p.returncode == 130, (p.returncode, stderr[-2000:])
     assert "Traceback" not in stderr
     s = json.loads((out / "summary.json").read_text())
-    assert s["status"] == "interrupted" and "interrupted" in s["message"] and 0 < s["t_last"] < 40.0
+    assert s["status"] == "interrupted" and "interrupted" in s["message"] and 0 < s["t_last"] < 2000.0
     # the message counts the steps that were done, as far as the rows recorded go
     assert 0 < s["steps"] and abs(s["steps"] * s["step"] - s["t_last"]) <= s["output_interval"] + 1e-9, s
     from robofmu.cosim.results import read_results
 
     t = read_results(str(out / "results.parquet"))
-    assert t["_status"] == "interrupted" and 1 < t["time"].size < 40001
+    assert t["_status"] == "interrupted" and 1 < t["time"].size < 2000001
 
 
 def test_ctrl_c_during_reference_keeps_what_was_computed(tmp_path):
