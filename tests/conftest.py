@@ -1,5 +1,24 @@
 """Fixtures shared by the test files."""
+import os
+
 import pytest
+
+
+@pytest.fixture(scope="session", autouse=True)
+def fmu_cache(tmp_path_factory):
+    """One FMU cache for the session ($ROBOFMU_CACHE; the stability analyses and the compiled master go
+    beside it): the paper's FMUs are built once, not once per test file, and nothing lands in ~/.cache.
+    Entries are keyed by robofmu's sources and the build table, so sharing them is what a user's cache
+    does; a test that damages an entry uses its own cache directory."""
+    d = tmp_path_factory.getbasetemp() / "fmucache"
+    d.mkdir(exist_ok=True)
+    old = os.environ.get("ROBOFMU_CACHE")
+    os.environ["ROBOFMU_CACHE"] = str(d)
+    yield str(d)
+    if old is None:
+        os.environ.pop("ROBOFMU_CACHE", None)
+    else:
+        os.environ["ROBOFMU_CACHE"] = old
 
 
 @pytest.fixture(scope="session")

@@ -24,9 +24,9 @@ def cli(*args, env=None, timeout=600, **kw):
 
 
 @pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    """A cache with the paper's and the PID example's FMUs."""
-    d = str(tmp_path_factory.mktemp("cache"))
+def cache(fmu_cache):
+    """The session's cache with the paper's and the PID example's FMUs."""
+    d = fmu_cache
     from robofmu.cosim.scenario import parse_scenario, resolve_fmus
 
     resolve_fmus(parse_scenario(PAPER), d)

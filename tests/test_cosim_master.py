@@ -22,8 +22,8 @@ CONTINUOUS = os.path.join(SCEN, "paper_continuous.toml")  # RK4 controllers: con
 
 
 @pytest.fixture(scope="session")
-def cache(tmp_path_factory):
-    d = str(tmp_path_factory.mktemp("fmucache"))
+def cache(fmu_cache):
+    d = fmu_cache
     from robofmu.cosim.scenario import resolve_fmus
 
     resolve_fmus(parse_scenario(PAPER), d)

@@ -27,11 +27,8 @@ RECORD = [f"{i}.{v}" for c in LOOPS for i in (f"plant_{c}", c) for v in ("q", "t
 
 
 @pytest.fixture(scope="module")
-def fmucache(tmp_path_factory):
-    # one FMU cache for tests/test_ssp.py and tests/test_importers.py: the paper FMUs are built once a session
-    d = tmp_path_factory.getbasetemp() / "ssp_fmucache"
-    d.mkdir(exist_ok=True)
-    return str(d)
+def fmucache(fmu_cache):
+    return fmu_cache  # the session's (conftest.py): the paper FMUs are built once a session
 
 
 def jacobi_run(scen, cache):
@@ -198,10 +195,11 @@ def default_case(tmp_path_factory, fmucache):
 
 
 # 40 s at the FMUs' 1e-4 s step take 14 s in libcosim, 71 s in ecos and 300 s in fmpy.ssp (a Python loop) here
-# (bench/importers_default_step.py), so the suite runs ecos and fmpy.ssp over the first 8 s (steady-state window
-# [6, 8] s); ROBOFMU_FULL_IMPORTERS=1 runs all three over 40 s (docs/other_tools.md has the numbers).
-_SHORT = None if os.environ.get("ROBOFMU_FULL_IMPORTERS") else 8.0
-DEFAULT_STEP_HORIZON = {"ecos": _SHORT, "fmpy-ssp": _SHORT}
+# (bench/importers_default_step.py), so the suite runs ecos over the first 8 s (steady-state window [6, 8] s) and
+# fmpy.ssp over 4 s ([3, 4] s); ROBOFMU_FULL_IMPORTERS=1 runs all three over 40 s (docs/other_tools.md has the
+# numbers).
+_FULL = bool(os.environ.get("ROBOFMU_FULL_IMPORTERS"))
+DEFAULT_STEP_HORIZON = {"ecos": None if _FULL else 8.0, "fmpy-ssp": None if _FULL else 4.0}
 
 
 @pytest.mark.slow

@@ -22,11 +22,8 @@ BIN = os.path.dirname(sys.executable)
 
 
 @pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    # one FMU cache for tests/test_ssp.py and tests/test_importers.py: the paper FMUs are built once a session
-    d = tmp_path_factory.getbasetemp() / "ssp_fmucache"
-    d.mkdir(exist_ok=True)
-    return str(d)
+def cache(fmu_cache):
+    return fmu_cache  # the session's (conftest.py): the paper FMUs are built once a session
 
 
 @pytest.fixture(autouse=True)

@@ -40,8 +40,8 @@ SLOW = ('keep = ["proposed"]\nstop_time = 4.0\nstep = 2e-4\nordering = "gauss-se
 
 
 @pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    d = str(tmp_path_factory.mktemp("fmus"))
+def cache(fmu_cache):
+    d = fmu_cache
     plan_sweep(_sweep_file(d, SMALL), d)  # builds the paper graph's FMUs once
     return d
 
