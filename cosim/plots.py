@@ -36,22 +36,24 @@ def save_figure(fig, path: str, dpi: int = 110) -> str:
 
 
 def decimate(t: np.ndarray, y: np.ndarray, max_points: int = 2000):
-    """(t, y) with at most ~max_points samples: per bucket the first time with the bucket's min and max."""
+    """(t, y) with at most ~max_points samples: per bucket the first time with the bucket's min and max
+    (NaN ignored unless the whole bucket is NaN).  Vectorized: a Python loop over the buckets took 1 s of
+    a paper run's 4 s of figures."""
     n = t.size
     if n <= max_points:
         return t, y
     b = max_points // 2
     edges = np.linspace(0, n, b + 1).astype(int)
-    tt, yy = [], []
+    lo, hi = edges[:-1], edges[1:]
+    keep = hi > lo
+    lo, hi = lo[keep], hi[keep]
     y2 = y if y.ndim == 2 else y[:, None]
-    for lo, hi in zip(edges[:-1], edges[1:]):
-        if hi <= lo:
-            continue
-        seg = y2[lo:hi]
-        tt += [t[lo], t[hi - 1]]
-        yy += [np.nanmin(seg, axis=0), np.nanmax(seg, axis=0)]
-    out = np.array(yy)
-    return np.array(tt), (out if y.ndim == 2 else out[:, 0])
+    tt = np.empty(2 * lo.size, dtype=t.dtype)
+    tt[0::2], tt[1::2] = t[lo], t[hi - 1]
+    out = np.empty((2 * lo.size, y2.shape[1]), dtype=np.result_type(y2.dtype, np.float64))
+    out[0::2] = np.fmin.reduceat(y2, lo, axis=0)  # buckets are contiguous: [lo[i], lo[i+1]), the last to n
+    out[1::2] = np.fmax.reduceat(y2, lo, axis=0)
+    return tt, (out if y.ndim == 2 else out[:, 0])
 
 
 def _groups(columns: list[str]) -> dict:

@@ -321,3 +321,31 @@ def test_sampled_controllers_offer_no_output_derivatives(cache):
                      "comparison": 0}, order
     sc2, _, mds2 = prepare(CONTINUOUS, cache)
     assert int(mds2["proposed"].coSimulation.maxOutputDerivativeOrder) == 1
+
+
+def test_decimated_series_keep_every_bucket_extreme():
+    """The figures' decimation against a direct per-bucket reduction: at most max_points samples, each
+    bucket's first and last time, its min and max (a single-sample spike survives), NaN ignored unless a
+    bucket is all NaN, and short series untouched."""
+    from robofmu.cosim.plots import decimate
+
+    rng = np.random.default_rng(3)
+    n = 40_001
+    t = np.linspace(0.0, 40.0, n)
+    y = rng.normal(size=(n, 2))
+    y[12_345, 0] = 1e3  # a one-sample spike
+    y[100:200, 1] = np.nan  # all NaN in some buckets, partly in others
+    td, yd = decimate(t, y, max_points=2000)
+    assert td.size == yd.shape[0] <= 2000 and yd.shape[1] == 2
+    edges = np.linspace(0, n, 1001).astype(int)
+    for k, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
+        assert td[2 * k] == t[lo] and td[2 * k + 1] == t[hi - 1]
+        for j in range(2):
+            seg = y[lo:hi, j]
+            seg = seg[~np.isnan(seg)]
+            want = (seg.min(), seg.max()) if seg.size else (np.nan, np.nan)
+            assert np.array_equal(yd[2 * k:2 * k + 2, j], want, equal_nan=True), (k, j)
+    assert yd[:, 0].max() == 1e3
+    assert np.array_equal(decimate(t, y[:, 0])[1], decimate(t, y)[1][:, 0])
+    short = t[:1500]
+    assert decimate(short, short)[0] is short
