@@ -35,6 +35,55 @@ def save_figure(fig, path: str, dpi: int = 110) -> str:
     return path
 
 
+_SUPERSCRIPT = str.maketrans("-0123456789", "\u207b\u2070\u00b9\u00b2\u00b3\u2074\u2075\u2076\u2077\u2078\u2079")
+
+
+def _plain_tick(s: str) -> str:
+    """'$\\mathdefault{-10^{-3}}$' -> '\u221210\u207b\u00b3': a log axis' mathtext tick label as plain text;
+    anything else unchanged."""
+    head, tail = "$\\mathdefault{", "}$"
+    if not (s.startswith(head) and s.endswith(tail)):
+        return s
+    body = s[len(head):-len(tail)].replace("\\times", "\u00d7")
+    if "^{" in body:
+        base, _, exp = body.partition("^{")
+        if not exp.endswith("}"):
+            return s
+        body = base + exp[:-1].translate(_SUPERSCRIPT)
+    if any(c in body for c in "\\{}^$"):
+        return s
+    return body.replace("-", "\u2212", 1) if body.startswith("-") else body
+
+
+def plain_log_ticks(ax, which: str = "y") -> None:
+    """Tick labels of a log or symlog axis as plain text (10\u207b\u00b3) instead of mathtext: parsing those
+    labels took about a fifth of the paper figures' drawing time.  Call after set_yscale / set_xscale,
+    which install the formatters this wraps."""
+    from matplotlib.ticker import Formatter
+
+    class _Plain(Formatter):
+        def __init__(self, inner):
+            self.inner = inner
+
+        def set_axis(self, axis):
+            super().set_axis(axis)
+            self.inner.set_axis(axis)
+
+        def set_locs(self, locs):
+            self.inner.set_locs(locs)
+
+        def __call__(self, x, pos=None):
+            return _plain_tick(self.inner(x, pos))
+
+        def format_ticks(self, values):
+            self.set_locs(values)
+            return [self(v, i) for i, v in enumerate(values)]
+
+    axis = ax.yaxis if which == "y" else ax.xaxis
+    axis.set_major_formatter(_Plain(axis.get_major_formatter()))
+    axis.set_minor_formatter(_Plain(axis.get_minor_formatter()))
+
+
 def decimate(t: np.ndarray, y: np.ndarray, max_points: int = 2000):
     """(t, y) with at most ~max_points samples: per bucket the first time with the bucket's min and max
     (NaN ignored unless the whole bucket is NaN).  Vectorized: a Python loop over the buckets took 1 s of

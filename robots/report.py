@@ -15,7 +15,7 @@ import os
 
 import numpy as np
 
-from ..cosim.plots import decimate, new_figure, save_figure
+from ..cosim.plots import decimate, new_figure, plain_log_ticks, save_figure
 
 STYLE = {"proposed": ("tab:blue", "-"), "comparison": ("tab:red", "--"), "model-based": ("tab:green", ":")}
 
@@ -84,6 +84,7 @@ def paper_figures(runs: dict, out_dir: str | None, jobs: int = 2, want=None) -> 
         a2.set_ylabel(f"$z_{{1{j + 1}}}$ [rad] (symlog)")
         a2.set_xlabel("time [s]")
         a2.set_yscale("symlog", linthresh=1e-6)
+        plain_log_ticks(a2)
         a2.grid(alpha=0.3)
         _legend(a2, loc="upper right", fontsize=8)
         paths.append(_save(fig, f"fig{num:02d}_tracking_joint{j + 1}.png"))
@@ -151,6 +152,7 @@ def paper_figures(runs: dict, out_dir: str | None, jobs: int = 2, want=None) -> 
                             label=f"joint {j + 1} {lab}")
                 shown = "final"
         a1.set_yscale("log")
+        plain_log_ticks(a1)
         if lows:
             a1.set_ylim(bottom=max(min(lows) / 3, 1e-12))
         a1.set_ylabel("$\\|\\hat W_i\\|$ [N m] (log)")
@@ -189,6 +191,7 @@ def paper_figures(runs: dict, out_dir: str | None, jobs: int = 2, want=None) -> 
             a_out.set_ylabel(f"joint {j + 1} [N m]")
             a_err.set_ylabel(f"$\\varepsilon_{j + 1}$ [N m]")
             a_err.set_yscale("symlog", linthresh=1e-3)
+            plain_log_ticks(a_err)
             _legend(a_out, loc="upper right", fontsize=7)
             _legend(a_err, loc="upper right", fontsize=7)
         kinds = [lab for lab in runs if lab in TARGETS] or list(TARGETS)
@@ -217,6 +220,7 @@ def paper_figures(runs: dict, out_dir: str | None, jobs: int = 2, want=None) -> 
                      "(C qd + G) and its estimate (top), the error (bottom)", fontsize=9)
         a2.set_ylabel("$\\omega - \\hat\\omega$ [N m]")
         a2.set_yscale("symlog", linthresh=1e-4)
+        plain_log_ticks(a2)
         a2.set_xlabel("time [s]")
         paths.append(_save(fig, f"fig{num:02d}_observer_joint{j + 1}.png"))
         num += 1

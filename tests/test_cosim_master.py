@@ -349,3 +349,32 @@ def test_decimated_series_keep_every_bucket_extreme():
     assert np.array_equal(decimate(t, y[:, 0])[1], decimate(t, y)[1][:, 0])
     short = t[:1500]
     assert decimate(short, short)[0] is short
+
+
+def test_log_tick_labels_are_plain_text():
+    """plain_log_ticks: a log and a symlog axis label their decades as plain text, the same numbers that
+    matplotlib's mathtext labels show."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    from robofmu.cosim.plots import _plain_tick, new_figure, plain_log_ticks
+
+    fig = new_figure()
+    FigureCanvasAgg(fig)
+    a, b = fig.subplots(2, 1)
+    a.plot([1, 2, 3], [1e-4, 1e-2, 1.0])
+    a.set_yscale("log")
+    b.plot([1, 2, 3], [-1e-2, 0.0, 1e-1])
+    b.set_yscale("symlog", linthresh=1e-4)
+    fig.canvas.draw()
+    before = {ax: [t.get_text() for t in ax.yaxis.get_ticklabels()] for ax in (a, b)}
+    assert all(any(s.startswith("$") for s in v) for v in before.values())  # mathtext before
+    for ax in (a, b):
+        plain_log_ticks(ax)
+    fig.canvas.draw()
+    for ax in (a, b):
+        got = [t.get_text() for t in ax.yaxis.get_ticklabels()]
+        assert got == [_plain_tick(s) for s in before[ax]] and not any("$" in s for s in got), got
+    assert "10\u207b\u00b2" in [t.get_text() for t in a.yaxis.get_ticklabels()]
+    assert "\u221210\u207b\u00b2" in [t.get_text() for t in b.yaxis.get_ticklabels()]
+    assert _plain_tick("$\\mathdefault{2\\times10^{-3}}$") == "2\u00d710\u207b\u00b3"
+    assert _plain_tick("$\\alpha$") == "$\\alpha$"
