@@ -57,8 +57,8 @@ def _plain_tick(s: str) -> str:
 
 def plain_log_ticks(ax, which: str = "y") -> None:
     """Tick labels of a log or symlog axis as plain text (10\u207b\u00b3) instead of mathtext: parsing those
-    labels took about a fifth of the paper figures' drawing time.  Call after set_yscale / set_xscale,
-    which install the formatters this wraps."""
+    labels took 13 % of the paper figures' drawing CPU (median of paired rounds).  Call after set_yscale /
+    set_xscale, which install the formatters this wraps."""
     from matplotlib.ticker import Formatter
 
     class _Plain(Formatter):
@@ -86,8 +86,8 @@ def plain_log_ticks(ax, which: str = "y") -> None:
 
 def decimate(t: np.ndarray, y: np.ndarray, max_points: int = 2000):
     """(t, y) with at most ~max_points samples: per bucket the first time with the bucket's min and max
-    (NaN ignored unless the whole bucket is NaN).  Vectorized: a Python loop over the buckets took 1 s of
-    a paper run's 4 s of figures."""
+    (NaN ignored unless the whole bucket is NaN).  Vectorized: a Python loop over the buckets took about
+    1 s (profiled) of a paper run's figures."""
     n = t.size
     if n <= max_points:
         return t, y

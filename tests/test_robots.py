@@ -69,8 +69,8 @@ def plant_fmus(tmp_path_factory):
             path, kw = _arm_or_skip(name)
             cfg = config_from_dict({"robot": {"urdf": path, **kw}}, where="test")
             fmu = str(root / f"{name}.fmu")
-            # -O0: these tests compare values, not speed; xarm7's plant compiles in 5 s instead of 27 s at -O2
-            # (x86-64 without -march has no FMA contraction, so the arithmetic is the same)
+            # -O0: these tests compare values (to 1e-9 relative, 1e-6 rad), not speed; xarm7's plant compiles
+            # in 5 s instead of 27 s at -O2, and the optimization level changes results by rounding at most
             build_fmu(cfg.plant_block(), fmu, model_identifier="plant", jobs=2, extra_cflags=["-O0"])
             built[name] = (cfg.arm, fmu)
         return built[name]
