@@ -37,7 +37,7 @@ def cache(fmu_cache):
 def test_ctrl_c_during_run_keeps_partial_results_marked(tmp_path, cache):
     out = tmp_path / "out"
     # paper.toml's 40 s at 1 kHz are over in about 0.5 s once loaded: 2000 s last long enough to be interrupted
-    # ("running" is written before the FMUs are loaded, hence the 3 s wait after it)
+    # ("running" is written before the FMUs are loaded (about 0.4 s here), hence the 5 s wait after it)
     p = subprocess.Popen([sys.executable, "-m", "robofmu.cosim.cli", "run", PAPER, "--out", str(out), "--no-plots",
                           "--stop-time", "2000"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
@@ -50,7 +50,7 @@ def test_ctrl_c_during_run_keeps_partial_results_marked(tmp_path, cache):
         except (OSError, ValueError):
             pass
         time.sleep(0.05)
-    time.sleep(3.0)
+    time.sleep(5.0)
     os.killpg(p.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole foreground group
     stdout, stderr = p.communicate(timeout=120)
     assert p.returncode == 130, (p.returncode, stderr[-2000:])
