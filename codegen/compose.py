@@ -33,21 +33,22 @@ def map_eval(f: ca.Function, *args) -> list[np.ndarray]:
     by all samples; returns one (K, nnz_out_j) array per output.  The arrays go to CasADi as buffers
     (no copy): converting a 40 001 x 520 numpy array to a DM element by element took 7 s, longer than
     evaluating the function on it."""
-    K = {a.shape[0] for a in map(np.asarray, args) if a.ndim == 2}
+    # C-order (K, n) is CasADi's column-major (n, K); the arrays must outlive evaluate()
+    args = [np.ascontiguousarray(a, dtype=float) for a in args]
+    K = {a.shape[0] for a in args if a.ndim == 2}
     if len(K) != 1:
         raise ValueError(f"map_eval({f.name()}): the per-sample arguments must have one row count, got {sorted(K)}")
     K = K.pop()
-    shared = [np.asarray(a).ndim != 2 for a in args]
+    shared = [a.ndim != 2 for a in args]
     dense = all(f.sparsity_in(i).is_dense() for i in range(f.n_in())) and \
         all(f.sparsity_out(j).is_dense() for j in range(f.n_out()))
     if not dense:  # the buffer interface takes nonzeros; a sparse signature goes through DMs
-        out = f.map(K)(*[a if s else np.asarray(a, dtype=float).T for a, s in zip(args, shared)])
+        out = f.map(K)(*[a if s else a.T for a, s in zip(args, shared)])
         out = out if isinstance(out, (list, tuple)) else [out]
         return [np.asarray(o, dtype=float).T for o in out]
     m = f.map(K, shared, [False] * f.n_out(), {})
     buf, evaluate = m.buffer()
-    keep = [np.ascontiguousarray(np.asarray(a, dtype=float)) for a in args]  # (K, n) C-order = (n, K) CasADi
-    for i, a in enumerate(keep):
+    for i, a in enumerate(args):
         if a.size != m.nnz_in(i):
             raise ValueError(f"map_eval({f.name()}): argument {f.name_in(i)} has {a.size} values, expected "
                              f"{m.nnz_in(i)} ({f.nnz_in(i)} per sample{'' if shared[i] else f' x {K}'})")

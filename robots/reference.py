@@ -239,13 +239,6 @@ def simulate_rk4(cl: ClosedLoop, h: float, t_end: float = 40.0, dt_out: float = 
 # signals and metrics
 
 
-def _eval_map(f: ca.Function, *cols):
-    """Evaluate f column-wise over samples (each arg: (K, m) array or a constant vector)."""
-    from ..codegen.compose import map_eval
-
-    return map_eval(f, *(np.asarray(c, dtype=float) for c in cols))[0]
-
-
 def closed_loop_signals(cl: ClosedLoop, traj: Trajectory) -> dict[str, np.ndarray]:
     """Named (K, n) arrays: q, qd, xd, xd_dot, z1, z2, tau, alpha, alpha_dot, S1, nn, W_norm,
     omega_hat, tau_f, tau_bias, omega, eps (where they exist)."""
@@ -299,7 +292,9 @@ def network_target(fns, pa, kind: str, sig: dict, mass_scale: float = 1.0) -> np
     if kind == "comparison":
         target = target + fns.mass_matrix(qs, pa) @ ads
     f = ca.Function("nn_target", [qs, qds, als, ads], [mass_scale * target])
-    return _eval_map(f, q, qd, a, ad)
+    from ..codegen.compose import map_eval
+
+    return map_eval(f, q, qd, a, ad)[0]
 
 
 def _window(t, a, t0, t1):

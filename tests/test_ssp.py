@@ -26,12 +26,6 @@ def cache(fmu_cache):
     return fmu_cache  # the session's (conftest.py): the paper FMUs are built once a session
 
 
-@pytest.fixture(autouse=True)
-def _cache_env(cache, monkeypatch):
-    # parse_scenario(FILE.ssp) extracts FMUs into the default cache: keep it in the test's
-    monkeypatch.setenv("ROBOFMU_CACHE", cache)
-
-
 def variant(tmp_path, name="s.toml", **keys):
     lines = ["[scenario]", f'base = "{PAPER}"'] + [f"{k} = {v!r}".replace("'", '"') for k, v in keys.items()]
     p = tmp_path / name
