@@ -35,6 +35,7 @@ from __future__ import annotations
 import ctypes
 import math
 import os
+import re
 import shutil
 import sys
 import time as _time
@@ -202,7 +203,7 @@ class _Inst:
         out = [self.vars[n] for n in self.order if n.startswith(var + "[") and n.endswith("]")
                and "[" not in n[len(var) + 1: -1]]
         if not out:
-            stem = sorted({n.split("[")[0] for n in self.order})
+            stem = sorted({re.sub(r"\[[0-9,]+\]", "", n) for n in self.order})  # q[1] -> q, der(x.W[3]) -> der(x.W)
             raise CosimError(f"{where}: {self.name} has no variable {var!r} (has: {', '.join(stem)})")
         return [self.elem(v, where) for v in out]
 
