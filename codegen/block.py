@@ -98,6 +98,9 @@ class Block:
     step: ca.Function
     options: dict = field(default_factory=dict)  # structural build options, recorded for the spec/GUID
     model: object = None  # the declaration (robofmu.codegen.model.Model) the Block was compiled from
+    # optional (t, h, x, u, p) -> (y, x_next), equal to (output, step) bit for bit but computing what they
+    # share once (Model.compile makes it); the FMU uses it when its outputs are read just before a step
+    output_step: ca.Function | None = None
     # what the Block was built from, for post-processing and tests (not part of the contract)
     layout: object = None  # the ParamLayout behind `parameters`
     arm_functions: object = None  # plant: the ArmFunctions its equations use
@@ -163,6 +166,8 @@ class Block:
             "deriv": ([1, nx, nu, np_], [nx]),
             "step": ([1, 1, nx, nu, np_], [nx]),
         }
+        if self.output_step is not None:
+            expect["output_step"] = ([1, 1, nx, nu, np_], [ny, nx])
         for fname, (ins, outs) in expect.items():
             f = getattr(self, fname)
             got_in = [f.size1_in(i) * f.size2_in(i) for i in range(f.n_in())]

@@ -26,6 +26,10 @@ CasADi forward AD and by rebuilding the integrator with a time-varying input (`d
     <prefix>_output_der (t, x, u, du, p)     -> ydot     dy/dt = dy/dt|expl + dy/dx xdot + dy/du du
     <prefix>_jvp        (t, x, u, p, dx, du) -> dy, dxdot            directional derivatives
     <prefix>_jvp_init   (t, p, u, dp, du)    -> dx0, dy, dxdot       ... through x0 = init(p, u)
+
+and, when the Block has one (Model.compile makes it), its `output_step`:
+
+    <prefix>_output_step (t, h, x, u, p)     -> y, x_next   output and step from one graph
 """
 from __future__ import annotations
 
@@ -64,6 +68,8 @@ class GeneratedC:
     real: str = "double"
     work: dict[str, tuple[int, int, int, int]] = field(default_factory=dict)  # per kind (arg, res, iw, w)
     input_hold: str = ""  # how step_du follows the input ramp (fmu_extras only), see input_hold_step
+    step_uses_time: bool = True  # x_next of step depends on t (False only if shown structurally)
+    u_feeds_y: tuple = ()  # per input entry: does some output depend on it (direct feedthrough)? (True if unknown)
 
     @property
     def files(self) -> list[str]:
@@ -92,6 +98,24 @@ def dense_function(f: ca.Function, name: str) -> ca.Function:
     outs = [ca.densify(ca.vec(o)) for o in outs]
     return ca.Function(name, ins, outs, [f.name_in(i) for i in range(f.n_in())],
                        [f.name_out(i) for i in range(f.n_out())])
+
+
+def depends_on(f: ca.Function, i_in: int, i_out: int = 0) -> bool:
+    """Whether output i_out of `f` depends structurally on input i_in (True if CasADi cannot tell)."""
+    try:
+        return f.sparsity_jac(i_in, i_out).nnz() > 0
+    except RuntimeError:
+        return True
+
+
+def feedthrough(f: ca.Function, i_in: int, i_out: int = 0) -> tuple:
+    """Per entry of input i_in of `f`: whether output i_out depends on it structurally (all True if unknown)."""
+    try:
+        sp = f.sparsity_jac(i_in, i_out)
+        cols = set(sp.get_col())
+        return tuple(j in cols for j in range(f.numel_in(i_in)))
+    except RuntimeError:
+        return tuple(True for _ in range(f.numel_in(i_in)))
 
 
 def dense_functions(block: Block, prefix: str) -> dict[str, ca.Function]:
@@ -329,6 +353,9 @@ def generate_c(block: Block, directory: str, prefix: str, real: str = "double",
             raise CodegenError(f"block {block.name}: building the derivative Functions failed: {e}") from e
         funcs.update(extra)
         kinds = FUNCTION_KINDS + EXTRA_KINDS
+        if block.output_step is not None:
+            funcs["output_step"] = dense_function(block.output_step, f"{prefix}_output_step")
+            kinds = kinds + ("output_step",)
     basename = f"{prefix}_casadi"
     opts = {"casadi_int": "int", "with_header": True, "casadi_real": real}
     try:
@@ -358,4 +385,6 @@ def generate_c(block: Block, directory: str, prefix: str, real: str = "double",
         real=real,
         work=work,
         input_hold=how,
+        step_uses_time=depends_on(block.step, 0),
+        u_feeds_y=feedthrough(block.output, 2),
     )

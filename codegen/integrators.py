@@ -27,44 +27,48 @@ def _symbols(deriv: ca.Function):
     return t, h, x, u, p
 
 
-def rk4_step(deriv: ca.Function, substeps: int, name: str = "step") -> ca.Function:
-    """Classic fourth-order Runge-Kutta, `substeps` steps of h/substeps."""
-    substeps = _check_substeps(substeps)
-    t, h, x, u, p = _symbols(deriv)
+def advance(method: str, deriv: ca.Function, t, h, x, u, p, substeps: int, k1=None):
+    """The expression x(t + h) of `method` over `substeps` steps of h/substeps with u held.
+
+    k1: the derivative at (t, x, u, p) when the caller already has it as an expression (a Block's
+    output_step shares it with the outputs); otherwise the first stage calls `deriv` like the others.
+    Numerically the same value either way: k1 is deriv(t, x, u, p) evaluated by the same operations.
+    """
     dt = h / substeps
     xk = x
     for k in range(substeps):
         tk = t + k * dt
-        k1 = deriv(tk, xk, u, p)
-        k2 = deriv(tk + dt / 2, xk + dt / 2 * k1, u, p)
-        k3 = deriv(tk + dt / 2, xk + dt / 2 * k2, u, p)
-        k4 = deriv(tk + dt, xk + dt * k3, u, p)
-        xk = xk + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    return ca.Function(name, [t, h, x, u, p], [xk], ["t", "h", "x", "u", "p"], ["x_next"])
+        d1 = k1 if (k == 0 and k1 is not None) else None
+        if method == "rk4":
+            k1_ = d1 if d1 is not None else deriv(tk, xk, u, p)
+            k2 = deriv(tk + dt / 2, xk + dt / 2 * k1_, u, p)
+            k3 = deriv(tk + dt / 2, xk + dt / 2 * k2, u, p)
+            k4 = deriv(tk + dt, xk + dt * k3, u, p)
+            xk = xk + dt / 6 * (k1_ + 2 * k2 + 2 * k3 + k4)
+        elif method == "euler":
+            xk = xk + dt * (d1 if d1 is not None else deriv(tk, xk, u, p))
+        elif method == "midpoint":
+            k1_ = d1 if d1 is not None else deriv(tk, xk, u, p)
+            xk = xk + dt * deriv(tk + dt / 2, xk + dt / 2 * k1_, u, p)
+        else:
+            raise ValueError(f"unknown integrator {method!r}: expected one of {METHODS}")
+    return xk
 
 
-def euler_step(deriv: ca.Function, substeps: int, name: str = "step") -> ca.Function:
-    """Explicit (forward) Euler, `substeps` steps of h/substeps."""
-    substeps = _check_substeps(substeps)
-    t, h, x, u, p = _symbols(deriv)
-    dt = h / substeps
-    xk = x
-    for k in range(substeps):
-        xk = xk + dt * deriv(t + k * dt, xk, u, p)
-    return ca.Function(name, [t, h, x, u, p], [xk], ["t", "h", "x", "u", "p"], ["x_next"])
+def _builder(method: str, doc: str):
+    def build(deriv: ca.Function, substeps: int, name: str = "step") -> ca.Function:
+        substeps = _check_substeps(substeps)
+        t, h, x, u, p = _symbols(deriv)
+        xk = advance(method, deriv, t, h, x, u, p, substeps)
+        return ca.Function(name, [t, h, x, u, p], [xk], ["t", "h", "x", "u", "p"], ["x_next"])
+    build.__name__ = f"{method}_step"
+    build.__doc__ = doc
+    return build
 
 
-def midpoint_step(deriv: ca.Function, substeps: int, name: str = "step") -> ca.Function:
-    """Explicit midpoint rule (second order), `substeps` steps of h/substeps."""
-    substeps = _check_substeps(substeps)
-    t, h, x, u, p = _symbols(deriv)
-    dt = h / substeps
-    xk = x
-    for k in range(substeps):
-        tk = t + k * dt
-        k1 = deriv(tk, xk, u, p)
-        xk = xk + dt * deriv(tk + dt / 2, xk + dt / 2 * k1, u, p)
-    return ca.Function(name, [t, h, x, u, p], [xk], ["t", "h", "x", "u", "p"], ["x_next"])
+rk4_step = _builder("rk4", "Classic fourth-order Runge-Kutta, `substeps` steps of h/substeps.")
+euler_step = _builder("euler", "Explicit (forward) Euler, `substeps` steps of h/substeps.")
+midpoint_step = _builder("midpoint", "Explicit midpoint rule (second order), `substeps` steps of h/substeps.")
 
 
 def repeated_update(update: ca.Function, substeps: int, name: str = "step") -> ca.Function:

@@ -41,7 +41,7 @@ import numpy as np
 
 from .block import Block, Signal
 from .errors import ModelError
-from .integrators import BUILDERS, repeated_update
+from .integrators import BUILDERS, advance, repeated_update
 from .units import DISPLAY_UNITS, UnitError, parse_unit
 
 KINDS = ("parameter", "input", "state", "output")
@@ -245,12 +245,14 @@ class Model:
                 k += v.size
             return out
 
+        def inline_parts(inputs_, exprs, args):
+            f = ca.Function("decl", inputs_, [ca.vec(e) for e in exprs])
+            return f.call(args, True, False) if S is ca.MX else f.call(args)
+
         def inline(inputs_, exprs, args):
             if not exprs:
                 return S(0, 1)
-            f = ca.Function("decl", inputs_, [ca.vec(e) for e in exprs])
-            res = f.call(args, True, False) if S is ca.MX else f.call(args)
-            return ca.vertcat(*res)
+            return ca.vertcat(*inline_parts(inputs_, exprs, args))
 
         ax = [T] + pieces(X, states) + pieces(U, inputs) + pieces(P, params)
         xdot = inline(known_x, [self._der[v.name] for v in states], ax)
@@ -275,12 +277,43 @@ class Model:
             step = repeated_update(one, self.substeps, f"{name}_step")
         else:
             step = BUILDERS[self.integrator](deriv, self.substeps, f"{name}_step")
+        output_step = self._output_step(name, inline_parts, pieces, deriv, (T, H, X, U, P))
         opts = {"integrator": self.integrator_label or self.integrator, "substeps": self.substeps, **self.options}
         blk = Block(name, self.description, [self._signal(v) for v in states], [self._signal(v) for v in inputs],
                     [self._signal(v) for v in outputs], [self._signal(v) for v in params], init, output, deriv,
-                    step, options=opts, model=self)
+                    step, options=opts, model=self, output_step=output_step)
         blk.check()
         return blk
+
+    def _output_step(self, name, inline_parts, pieces, deriv, symbols):
+        """(t, h, x, u, p) -> (y, x_next): the outputs and the step from one inlined graph, so that what
+        they share (an RBF network, z2, tau, M(q)^-1) is computed once.  A Co-Simulation FMU reads its
+        outputs at (t, x, u) just before it steps from there; with this Function it computes both at
+        once and the doStep that follows reuses x_next (fmu/c/rf_core.h).  Same operations as `output`
+        and `step`, so the same values bit for bit (tests/test_model.py).  None when there is nothing
+        to share (no outputs or no states)."""
+        states, inputs, params, outputs = (self.of_kind(k) for k in ("state", "input", "parameter", "output"))
+        if not outputs or not states:
+            return None
+        T, H, X, U, P = symbols
+        t, h = self.time, self.step_size
+        xs, us, ps = [v.sym for v in states], [v.sym for v in inputs], [v.sym for v in params]
+        ny = len(outputs)
+        if self.integrator == "update":
+            if self.substeps > 1:
+                return None  # the first update runs at h/substeps: not the common case of a sampled controller
+            res = inline_parts([t, h] + xs + us + ps, [v.sym for v in outputs] + [self._update[v.name] for v in states],
+                               [T, H] + pieces(X, states) + pieces(U, inputs) + pieces(P, params))
+            y = ca.vertcat(*res[:ny])
+            xk = ca.vertcat(*res[ny:])
+        else:
+            res = inline_parts([t] + xs + us + ps, [v.sym for v in outputs] + [self._der[v.name] for v in states],
+                               [T] + pieces(X, states) + pieces(U, inputs) + pieces(P, params))
+            y = ca.vertcat(*res[:ny])
+            k1 = ca.vertcat(*res[ny:])
+            xk = advance(self.integrator, deriv, T, H, X, U, P, self.substeps, k1=k1)
+        return ca.Function(f"{name}_output_step", [T, H, X, U, P], [y, xk], ["t", "h", "x", "u", "p"],
+                           ["y", "x_next"])
 
     # -- internals --------------------------------------------------------------------------------
 

@@ -22,7 +22,7 @@ _VARI = {"fixed": "RF_VARIABILITY_FIXED", "tunable": "RF_VARIABILITY_TUNABLE",
          "continuous": "RF_VARIABILITY_CONTINUOUS"}
 
 RENAMED = ("rf_vars", "rf_vars3", "rf_u_start", "rf_p_start", "rf_x_nominal", "rf_init", "rf_output", "rf_deriv",
-           "rf_step", "rf_step_du", "rf_output_der", "rf_jvp", "rf_jvp_init")
+           "rf_step", "rf_step_du", "rf_output_der", "rf_jvp", "rf_jvp_init", "rf_output_step", "rf_u_feeds_y")
 
 
 def c_string(s: str) -> str:
@@ -69,6 +69,8 @@ def model_h(spec: FmuSpec, gen: GeneratedC, guid: str) -> str:
         f"#define RF_SZ_IW {gen.sz_iw}",
         f"#define RF_SZ_W {gen.sz_w}",
         f"#define RF_DEFAULT_STEP {c_double(spec.step_size)}",
+        f"#define RF_HAS_OUTPUT_STEP {1 if 'output_step' in gen.function_names else 0}",
+        f"#define RF_STEP_USES_TIME {1 if gen.step_uses_time else 0}",
         "",
         "/* per-model symbol names: several FMUs can share one process or one binary */",
     ]
@@ -134,6 +136,11 @@ def model_c(spec: FmuSpec, gen: GeneratedC) -> str:
     L += _double_table("rf_u_start", u_start)
     L += _double_table("rf_p_start", p_start)
     L += _double_table("rf_x_nominal", x_nominal)
+    feeds = list(gen.u_feeds_y)
+    if len(feeds) != spec.nu:  # unknown: every input feeds the outputs
+        feeds = [True] * spec.nu
+    L.append("/* per input entry: does some output depend on it directly? (else setting it keeps the outputs) */")
+    L.append(f"const unsigned char rf_u_feeds_y[RF_ALLOC(RF_NU)] = {{{', '.join('1' if f else '0' for f in feeds) or '0'}}};")
     L.append("")
     L += _call("rf_init", ["p", "u"], ["x0"], fn["init"], "const double *p, const double *u, double *x0")
     L += _call("rf_output", ["&t", "x", "u", "p"], ["y"], fn["output"],
@@ -153,6 +160,13 @@ def model_c(spec: FmuSpec, gen: GeneratedC) -> str:
     L += _call("rf_jvp_init", ["&t", "p", "u", "dp", "du"], ["dx0", "dy", "dxdot"], fn["jvp_init"],
                "double t, const double *p, const double *u, const double *dp, const double *du, double *dx0, "
                "double *dy, double *dxdot")
+    sig = "double t, double h, const double *x, const double *u, const double *p, double *y, double *x_next"
+    if "output_step" in fn:
+        L += _call("rf_output_step", ["&t", "&h", "x", "u", "p"], ["y", "x_next"], fn["output_step"], sig)
+    else:  # never called: RF_HAS_OUTPUT_STEP is 0
+        L += [f"int rf_output_step(rf_work_t *work, {sig}) {{",
+              "    (void)work; (void)t; (void)h; (void)x; (void)u; (void)p; (void)y; (void)x_next;",
+              "    return -1;", "}", ""]
     return "\n".join(L)
 
 

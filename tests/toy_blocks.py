@@ -179,6 +179,24 @@ def toy_filter(name: str = "toy_filter", substeps: int = 3):
     return m.compile()
 
 
+def toy_sampled(name: str = "toy_sampled", symbolics: str = "SX"):
+    """A sampled-data Model whose one-step update depends on t, with a direct-feedthrough output:
+    x+ = exp(-a h) x + h sin(t) u, y = x + u, s = sin(t) x[1]; its Block has an output_step."""
+    from robofmu.codegen.model import Model
+
+    m = Model(name, "time-varying sampled system", symbolics=symbolics, integrator="rk4")
+    a = m.parameter("a", 0.5, unit="1/s", description="decay rate", tunable=True, min=0.0)
+    u = m.input("u", 0.0, size=2, unit="1", description="input")
+    x = m.state("x", [0.1, -0.2], unit="1", description="state")
+    t, h = m.time, m.step_size
+    m.der(x, -a * x + ca.sin(t) * u)
+    m.update(x, ca.exp(-a * h) * x + h * ca.sin(t) * u)
+    m.set_integrator("update", 1, label="exponential Euler")
+    m.output("y", x + u, unit="1", description="state plus input (direct feedthrough)")
+    m.output("s", ca.sin(t) * x[0], unit="1", description="time-varying output")
+    return m.compile()
+
+
 def dc_motor() -> Block:
     import os
     import sys
@@ -191,7 +209,8 @@ def dc_motor() -> Block:
     return decl().compile()
 
 
-BLOCKS = {"plant": toy_plant, "ctrl": toy_controller, "source": toy_source, "filter": toy_filter, "dc": dc_motor}
+BLOCKS = {"plant": toy_plant, "ctrl": toy_controller, "source": toy_source, "filter": toy_filter, "dc": dc_motor,
+          "sampled": toy_sampled}
 
 
 def perturbed(block: Block, kind: str = "step", rel: float = 1e-9) -> Block:

@@ -584,7 +584,7 @@ static int rf_settable(rf_instance_t *S, const rf_var_t *v, const char *fname) {
 fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Real value[]) {
     fmi2Status status = fmi2OK;
     size_t i;
-    int before_init;
+    int before_init, feeds_y = 0;
     RF_BEGIN(fmi2SetReal);
     CALL(rf_check_vrs(S, "fmi2SetReal", vr, nvr, value));
     before_init = (S->d.machine_state & (RF_Instantiated | RF_InitializationMode)) != 0;
@@ -604,9 +604,10 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
         case RF_ARRAY_P: S->d.p[v->index] = value[i]; break;
         default: S->d.x[v->index] = value[i]; break;
         }
+        feeds_y |= rf_core_feeds_y(v->array, v->index);
     }
     if (nvr > 0) {
-        rf_core_touch(&S->d);
+        rf_core_touch_inputs(&S->d, feeds_y || before_init);
         if (before_init) S->d.x_dirty = 1;
     }
 END:
@@ -710,7 +711,7 @@ fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
     }
     memset(st, 0, sizeof *st);
     st->magic = RF_FMUSTATE_MAGIC;
-    st->d = S->d;
+    rf_core_save_state(&st->d, &S->d);
     *FMUstate = (fmi2FMUstate)st;
     return fmi2OK;
 }
@@ -721,7 +722,7 @@ fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate) {
     st = rf_as_state(S, "fmi2SetFMUstate", FMUstate);
     if (!st) return fmi2Error;
     if (!rf_state_fits(S, "fmi2SetFMUstate", &st->d)) return fmi2Error;
-    S->d = st->d;
+    rf_core_restore_state(&S->d, &st->d);
     rf_log(S, fmi2OK, RF_LOG_EVENTS, "fmi2SetFMUstate", "state restored: %s at t = %.17g",
            rf_state_name(S->d.machine_state), S->d.time);
     return fmi2OK;
@@ -792,7 +793,7 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedSta
     }
     memset(st, 0, sizeof *st);
     st->magic = RF_FMUSTATE_MAGIC;
-    st->d = d;
+    rf_core_save_state(&st->d, &d);
     *FMUstate = (fmi2FMUstate)st;
     return fmi2OK;
 }

@@ -606,7 +606,7 @@ static int rf_settable3(rf_instance_t *S, const rf_var3_t *v, const char *fname)
 fmi3Status fmi3SetFloat64(fmi3Instance instance, const fmi3ValueReference valueReferences[], size_t nValueReferences,
                           const fmi3Float64 values[], size_t nValues) {
     size_t i, j, total, k;
-    int before_init;
+    int before_init, feeds_y = 0;
     const char *fname = "fmi3SetFloat64";
     RF_BEGIN(fmi3SetFloat64);
     if (!rf_check_vrs3(S, fname, "valueReferences", valueReferences, nValueReferences, &total)) return fmi3Error;
@@ -628,10 +628,13 @@ fmi3Status fmi3SetFloat64(fmi3Instance instance, const fmi3ValueReference valueR
     for (i = 0; i < nValueReferences; i++) {
         const rf_var3_t *v = &rf_vars3[valueReferences[i]];
         double *vec = v->array == RF_ARRAY_U ? S->d.u : S->d.p;
-        for (j = 0; j < rf_size3(v); j++) vec[rf_elem(v, j)] = values[k++];
+        for (j = 0; j < rf_size3(v); j++) {
+            vec[rf_elem(v, j)] = values[k++];
+            feeds_y |= rf_core_feeds_y(v->array, rf_elem(v, j));
+        }
     }
     if (nValueReferences > 0) {
-        rf_core_touch(&S->d);
+        rf_core_touch_inputs(&S->d, feeds_y || before_init);
         if (before_init) S->d.x_dirty = 1;
     }
     return fmi3OK;
@@ -882,7 +885,7 @@ fmi3Status fmi3GetFMUState(fmi3Instance instance, fmi3FMUState *FMUState) {
         }
     }
     st->magic = RF_FMUSTATE_MAGIC;
-    st->d = S->d;
+    rf_core_save_state(&st->d, &S->d);
     *FMUState = (fmi3FMUState)st;
     return fmi3OK;
 }
@@ -892,7 +895,7 @@ fmi3Status fmi3SetFMUState(fmi3Instance instance, fmi3FMUState FMUState) {
     RF_BEGIN(fmi3SetFMUState);
     st = rf_as_state(S, "fmi3SetFMUState", FMUState);
     if (!st || !rf_state_fits(S, "fmi3SetFMUState", &st->d)) return fmi3Error;
-    S->d = st->d;
+    rf_core_restore_state(&S->d, &st->d);
     rf_log(S, fmi3OK, RF_LOG_EVENTS, "fmi3SetFMUState", "state restored: %s at t = %.17g",
            rf_state_name(S->d.machine_state), S->d.time);
     return fmi3OK;
@@ -959,7 +962,7 @@ fmi3Status fmi3DeserializeFMUState(fmi3Instance instance, const fmi3Byte seriali
         }
     }
     st->magic = RF_FMUSTATE_MAGIC;
-    st->d = d;
+    rf_core_save_state(&st->d, &d);
     *FMUState = (fmi3FMUState)st;
     return fmi3OK;
 }

@@ -49,6 +49,10 @@ typedef struct {
     int xd_dirty;
     int du_nonzero;              /* some du != 0: doStep uses step_du, else the plain step */
     int terminated;              /* CS: fmi2GetBooleanStatus(fmi2Terminated) */
+    /* reuse of the step computed with the outputs (RF_HAS_OUTPUT_STEP, see rf_ensure_y): */
+    double last_h;               /* CS: size of the last successful communication step, 0 before the first */
+    int xn_valid;                /* rf_scratch_t.xn = step(time, last_h, x, u, p); cleared by any change */
+    int xn_skip;                 /* output evaluations left without the step after one was wasted */
 } rf_data_t;
 
 /* scratch areas, not part of the FMU state */
@@ -61,7 +65,13 @@ typedef struct {
     double ry[RF_ALLOC(RF_NY)];
     double rxd[RF_ALLOC(RF_NX)];
     double ydot[RF_ALLOC(RF_NY)];
+    double xn[RF_ALLOC(RF_NX)]; /* the next state computed with the outputs, valid if rf_data_t.xn_valid */
 } rf_scratch_t;
+
+/* after a precomputed step went unused (the inputs changed before doStep, as in a Jacobi master, or the
+ * state was restored), the next RF_XN_RETRY output evaluations compute the outputs alone: a master that
+ * never steps from the point where it read the outputs pays one wasted step per RF_XN_RETRY + 1 reads */
+#define RF_XN_RETRY 63
 
 #if defined(__GNUC__)
 #define RF_MAYBE_UNUSED __attribute__((unused))
@@ -108,10 +118,38 @@ RF_MAYBE_UNUSED static void rf_core_start_values(rf_data_t *d, int fmu_type) {
     d->xd_dirty = 1;
 }
 
+/* inputs changed; feeds_y = 0 if no output depends on any of them (no direct feedthrough, the
+ * ModelStructure's dependencies): the outputs computed before stay valid, bit for bit */
+RF_MAYBE_UNUSED static void rf_core_touch_inputs(rf_data_t *d, int feeds_y) {
+    if (feeds_y) d->y_dirty = 1;
+    d->xd_dirty = 1;
+    if (d->xn_valid) d->xn_skip = RF_XN_RETRY; /* computed and not used */
+    d->xn_valid = 0;
+}
+
 /* anything that x, u, p or time depends on changed */
 RF_MAYBE_UNUSED static void rf_core_touch(rf_data_t *d) {
-    d->y_dirty = 1;
-    d->xd_dirty = 1;
+    rf_core_touch_inputs(d, 1);
+}
+
+/* does a change of vector entry (array, index) change the outputs? */
+RF_MAYBE_UNUSED static int rf_core_feeds_y(int array, int index) {
+    return array != RF_ARRAY_U || rf_u_feeds_y[index];
+}
+
+/* an FMU state copy never claims the precomputed step: that lives in the instance's scratch area */
+RF_MAYBE_UNUSED static void rf_core_save_state(rf_data_t *dst, const rf_data_t *src) {
+    *dst = *src;
+    dst->xn_valid = 0;
+}
+
+/* restoring a state discards a precomputed step of the current one (a predictor-corrector master reads
+ * the outputs at the end of its predictor step, then restores) */
+RF_MAYBE_UNUSED static void rf_core_restore_state(rf_data_t *d, const rf_data_t *src) {
+    int wasted = d->xn_valid;
+    *d = *src;
+    d->xn_valid = 0;
+    if (wasted) d->xn_skip = RF_XN_RETRY;
 }
 
 /* before the end of initialization the state follows init(p, u) */
@@ -134,11 +172,28 @@ RF_MAYBE_UNUSED static int rf_ensure_x(rf_instance_t *S, const char *fname) {
 }
 
 RF_MAYBE_UNUSED static int rf_ensure_y(rf_instance_t *S, const char *fname) {
-    int bad, status;
+    int bad, status, with_step;
     status = rf_ensure_x(S, fname);
     if (status > RF_WARNING) return status;
     if (!S->d.y_dirty) return RF_OK;
-    if (rf_output(&S->work, S->d.time, S->d.x, S->d.u, S->d.p, S->d.y) != 0) {
+    /* A Co-Simulation master reads the outputs at (t, x, u) and then usually steps from there with the
+     * step size it used before: compute that step now, with the outputs, sharing what they have in common,
+     * and let rf_core_do_step take it.  Same values bit for bit as output + step. */
+    with_step = 0;
+    if (RF_HAS_OUTPUT_STEP && S->d.fmu_type == RF_TYPE_CS && S->d.last_h > 0.0 && !S->d.du_nonzero) {
+        if (S->d.xn_skip > 0) {
+            S->d.xn_skip--;
+        } else {
+            with_step = 1;
+        }
+    }
+    if (with_step) {
+        if (rf_output_step(&S->work, S->d.time, S->d.last_h, S->d.x, S->d.u, S->d.p, S->d.y, S->s.xn) != 0) {
+            RF_CORE_ERROR(fname, "the model's output function failed");
+            return RF_ERROR;
+        }
+        S->d.xn_valid = 1;
+    } else if (rf_output(&S->work, S->d.time, S->d.x, S->d.u, S->d.p, S->d.y) != 0) {
         RF_CORE_ERROR(fname, "the model's output function failed");
         return RF_ERROR;
     }
@@ -220,7 +275,13 @@ RF_MAYBE_UNUSED static int rf_core_do_step(rf_instance_t *S, const char *fname, 
             return RF_ERROR;
         }
     }
-    if (S->d.du_nonzero) {
+    if (S->d.xn_valid && h == S->d.last_h && (t == S->d.time || !RF_STEP_USES_TIME) && !S->d.du_nonzero) {
+        /* computed with the outputs at this (h, x, u, p) and at the FMU time, which is the master's t within
+         * the tolerance above; a step that depends on t is reused only if the two are equal */
+        if (RF_NX > 0) memcpy(S->s.x_next, S->s.xn, sizeof(double) * (size_t)RF_NX);
+        S->d.xn_valid = 0;
+        rc = 0;
+    } else if (S->d.du_nonzero) {
         rc = rf_step_du(&S->work, t, h, S->d.x, S->d.u, S->d.du, S->d.p, S->s.x_next);
     } else {
         rc = rf_step(&S->work, t, h, S->d.x, S->d.u, S->d.p, S->s.x_next);
@@ -242,6 +303,7 @@ RF_MAYBE_UNUSED static int rf_core_do_step(rf_instance_t *S, const char *fname, 
     if (RF_NX > 0) memcpy(S->d.x, S->s.x_next, sizeof(double) * (size_t)RF_NX);
     S->d.time = t + h;
     S->d.last_successful_time = S->d.time;
+    S->d.last_h = h;
     rf_core_touch(&S->d);
     return RF_OK;
 }
@@ -338,7 +400,7 @@ RF_MAYBE_UNUSED static unsigned long long rf_get_u64(const unsigned char *b, siz
  *  72  uint64   payload size (sizeof rf_data_t)
  *  80  payload  raw rf_data_t (host byte order and padding)                                     */
 #define RF_SER_MAGIC "RFMUSTAT"
-#define RF_SER_VERSION 2u
+#define RF_SER_VERSION 3u
 #define RF_SER_HEADER 80u
 #define RF_SER_GUIDLEN 40u
 #define RF_SER_SIZE ((size_t)RF_SER_HEADER + sizeof(rf_data_t))

@@ -17,6 +17,8 @@
  *                               per Signal of p, u, y, x, der(x)
  *   RF_SZ_ARG, RF_SZ_RES, RF_SZ_IW, RF_SZ_W   CasADi work sizes (max over the Functions)
  *   RF_DEFAULT_STEP             DefaultExperiment stepSize (informational)
+ *   RF_HAS_OUTPUT_STEP          1 if rf_output_step computes output and step together (see below)
+ *   RF_STEP_USES_TIME           0 if step's result is known not to depend on t
  *   rf_*: renamed per model (<modelIdentifier>_rf_*) so that several FMUs can be linked into one
  *                               process or one binary.
  *
@@ -95,6 +97,7 @@ RF_INTERNAL extern const rf_var3_t rf_vars3[RF_ALLOC(RF_NVARS3)];
 RF_INTERNAL extern const double rf_u_start[RF_ALLOC(RF_NU)];
 RF_INTERNAL extern const double rf_p_start[RF_ALLOC(RF_NP)];
 RF_INTERNAL extern const double rf_x_nominal[RF_ALLOC(RF_NX)];
+RF_INTERNAL extern const unsigned char rf_u_feeds_y[RF_ALLOC(RF_NU)]; /* 1 if some output depends on u[i] */
 
 /* All return 0 on success, non-zero if the CasADi function reported a failure.  Outputs must not
  * alias inputs. */
@@ -107,6 +110,10 @@ RF_INTERNAL int rf_deriv(rf_work_t *work, double t, const double *x, const doubl
 /* x_next[NX] = step(t, h, x, u, p), u held over [t, t + h] */
 RF_INTERNAL int rf_step(rf_work_t *work, double t, double h, const double *x, const double *u, const double *p,
                         double *x_next);
+/* (y[NY], x_next[NX]) = (output(t, x, u, p), step(t, h, x, u, p)) computed together, bit for bit the same
+ * values; only if RF_HAS_OUTPUT_STEP (else it returns -1) */
+RF_INTERNAL int rf_output_step(rf_work_t *work, double t, double h, const double *x, const double *u, const double *p,
+                               double *y, double *x_next);
 /* x_next[NX] = step with the input ramp u + du (tau - t) over [t, t + h] (first-order hold) */
 RF_INTERNAL int rf_step_du(rf_work_t *work, double t, double h, const double *x, const double *u, const double *du,
                            const double *p, double *x_next);
