@@ -18,10 +18,12 @@ scenario records (every output of every instance, every 1 ms).
 
 Methods (all on the same extracted FMU binaries, the cached FMUs `robofmu run` uses):
   floor            one plant doStep + one controller doStep per exchange, for both loops: the summed
-                   fmi2DoStep time of the plant and controller instances in the C master's timed run
-                   (clock_gettime around every doStep) divided by their doStep calls per exchange
-                   (1; 2 for gauss-seidel-pc).  Everything above it is the price of the graph:
-                   exchanges, the two source FMUs, recording, the master.
+                   fmi2DoStep time of the plant and controller instances in the C master's floor run
+                   (cmaster.c TIMED = 2: clock_gettime around every doStep, and before it, untimed, one
+                   connected input re-set to its own value, so that the FMU computes its step inside
+                   fmi2DoStep instead of taking the one it computed with its outputs) divided by their
+                   doStep calls per exchange (1; 2 for gauss-seidel-pc).  Everything above it is the
+                   price of the graph: exchanges, the two source FMUs, recording, the master.
   C master         bench/c_master/cmaster.c (gcc -O2): the master's calls in the master's order, from a
                    graph file written from robofmu's resolved Master; dlopen + direct fmi2 calls.
   compiled master  robofmu.cosim.master.Master (compiled=True: the inner loop in cosim/c/stepper.c), in
@@ -36,7 +38,7 @@ and every ratio is taken within a round; the table gives the median of the per-r
 min and max, and the 1-min load average over the rounds.  --callgrind adds instruction counts
 (valgrind --tool=callgrind, repeatable under load): per exchange = (Ir at 2n - Ir at n exchanges) / n,
 which cancels start-up, imports and initialization; the floor's Ir is the inclusive Ir of fmi2DoStep in
-the plant and controller binaries (callgrind_annotate --inclusive=yes) of the C master's 2n run per
+the plant and controller binaries (callgrind_annotate --inclusive=yes) of the C master's 2n floor run per
 exchange; the same counts are split by call class from callgrind's call edges (the inclusive cost of
 every call into an FMU's fmi2* function; "master" is the rest), and --callgrind-only adds the compiled
 master without recording.  Agreement: the C master's and the Python master's recorded tables against
@@ -170,9 +172,10 @@ def write_graph(s: dict, K: int, path: str) -> dict:
     return {"columns": cols, "instances": names}
 
 
-def run_c(exe: str, graph: str, timed: bool, out: str | None = None) -> dict:
+def run_c(exe: str, graph: str, timed: int, out: str | None = None) -> dict:
+    """timed: 0 plain, 1 doSteps timed, 2 floor (doSteps timed, each after a re-set input: see cmaster.c)."""
     t = time.perf_counter()
-    r = subprocess.run([exe, graph, out or "-", "1" if timed else "0"], capture_output=True, text=True, timeout=1800)
+    r = subprocess.run([exe, graph, out or "-", str(int(timed))], capture_output=True, text=True, timeout=1800)
     wall = time.perf_counter() - t
     if r.returncode:
         raise SystemExit(f"cmaster failed: {r.stderr}")
@@ -366,7 +369,9 @@ def run_callgrind(s: dict, exe: str, n: int, tmp: str, methods: list) -> dict:
         ir[("C master", K)] = callgrind([exe, g, "-", "0"], f)
         costs[("C master", K)] = fmi_costs(f)
         if K == 2 * n:
-            out["floor"] = dostep_ir(f, floor_bins) / (per * K)
+            f2 = os.path.join(tmp, f"cg_{s['config']}_C_floor_{K}.out")
+            callgrind([exe, g, "-", "2"], f2)
+            out["floor"] = dostep_ir(f2, floor_bins) / (per * K)
         a = os.path.join(tmp, f"cg_{s['config']}_{K}.json")
         with open(a, "w") as fh:
             json.dump(master_args(s, K), fh)
@@ -442,15 +447,15 @@ def main(argv=None) -> int:
             print(f"\n{config}: {s['ordering']}, h = {s['h']:g} s, controllers {s['disc']}, {K} exchanges "
                   f"({K * s['h']:g} s simulated), floor instances {s['floor']}, load {load():.2f}", flush=True)
             # agreement (one run each, outside the timing)
-            c_rec = run_c(exe, graph, False, os.path.join(tmp, f"{config}.bin"))
+            c_rec = run_c(exe, graph, 0, os.path.join(tmp, f"{config}.bin"))
             m_rec = run_master(args, True, keep=True)
             agree = {"C master": compare_tables(c_rec["table"], m_rec["table"][:, [0] + [1 + m_rec["columns"].index(c) for c in gi["columns"]]])}
             if not a.no_python:
                 p_rec = run_master(args, False, keep=True)
                 agree["Python master"] = compare_tables(p_rec["table"], m_rec["table"])
             ssp = export_ssp_dir(s, K, tmp) if have_libcosim and s["ordering"] == "jacobi" else None
-            methods = {"C master": lambda: run_c(exe, graph, False),
-                       "C master, doSteps timed": lambda: run_c(exe, graph, True),
+            methods = {"C master": lambda: run_c(exe, graph, 0),
+                       "C master, floor run": lambda: run_c(exe, graph, 2),
                        "compiled master": lambda: run_master(args, True)}
             if not a.no_python:
                 methods["Python master"] = lambda: run_master(args, False)
@@ -481,7 +486,7 @@ def main(argv=None) -> int:
                         print(f"  {k}: did not complete: {got[k].get('message')}", flush=True)
                 for k in names:
                     per_round[k].append(got[k]["loop_s"] / K)
-                ct = got["C master, doSteps timed"]
+                ct = got["C master, floor run"]
                 calls = [ct["dostep_calls"][i] for i in floor_idx]
                 per = max(1, round(calls[0] / K))
                 floor_r.append(sum(ct["dostep_s"][i] for i in floor_idx) / (per * K))

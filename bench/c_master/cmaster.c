@@ -14,8 +14,12 @@
  * Recording: every record group's fmi2GetReal into a preallocated table every RECORD_EVERY steps and at
  * the end (as the master), written to OUT_FILE after the loop.  No bound checks: a status above
  * fmi2Warning stops the run (the rows recorded so far are written).
- * With TIMED = 1 every fmi2DoStep is timed (clock_gettime) and summed per instance: the floor of a
- * graph is the doStep time of its plant and controller instances.
+ * With TIMED = 1 every fmi2DoStep is timed (clock_gettime) and summed per instance.  TIMED = 2 (the
+ * floor) also sets one connected input of every instance to the value it has, untimed, just before its
+ * doStep: a robofmu FMU whose outputs were read at this point has already computed the step with them
+ * (fmu/c/rf_core.h) and would take it in fmi2DoStep for free; after the set it computes the step in
+ * fmi2DoStep, so the doStep time of the plant and controller instances is the cost of their steps, the
+ * floor of the graph.  The results are the same in every mode.
  *
  * usage: cmaster GRAPH_FILE OUT_FILE|- TIMED
  * GRAPH_FILE, whitespace-separated tokens:
@@ -85,6 +89,8 @@ typedef struct {
     fmi2ValueReference svr[MAXV];
     double sval[MAXV];
     double step_s;
+    int has_touch;                /* TIMED = 2: touch_vr, a connected input, is re-set before each doStep */
+    fmi2ValueReference touch_vr;
     long step_calls;
 } Fmu;
 
@@ -188,6 +194,16 @@ static char stop_msg[512] = "";
         if (st_ > fmi2Warning) die("%s: %s returned %s", (f)->name, what, STATUS[st_]); \
     } while (0)
 
+/* TIMED = 2: re-set a connected input to its own value (no change of the results) */
+static fmi2Status touch(Fmu *f) {
+    double v;
+    fmi2Status st;
+    if (!f->has_touch) return fmi2OK;
+    st = f->getReal(f->c, &f->touch_vr, 1, &v);
+    if (st > fmi2Warning) return st;
+    return f->setReal(f->c, &f->touch_vr, 1, &v);
+}
+
 int main(int argc, char **argv) {
     if (argc != 4) die("usage: cmaster GRAPH_FILE OUT_FILE|- TIMED");
     in = fopen(argv[1], "r");
@@ -224,6 +240,7 @@ int main(int argc, char **argv) {
         if (L[j].n > MAXV) die("link too wide");
         for (size_t e = 0; e < L[j].n; e++) L[j].svr[e] = (fmi2ValueReference)tol();
         for (size_t e = 0; e < L[j].n; e++) L[j].dvr[e] = (fmi2ValueReference)tol();
+        if (L[j].n && !F[L[j].dst].has_touch) F[L[j].dst].has_touch = 1, F[L[j].dst].touch_vr = L[j].dvr[0];
     }
     size_t ncol = 0;
     for (int r = 0; r < nr; r++) {
@@ -276,6 +293,7 @@ int main(int argc, char **argv) {
             for (int j = 0; j < nl; j++) memcpy(L[j].save, L[j].buf, sizeof(double) * L[j].n);
             for (int i = 0; i < ni; i++) LCHECK(&F[i], F[i].getState(F[i].c, &F[i].state), "fmi2GetFMUstate", t);
             for (int i = 0; i < ni; i++) {
+                if (timed == 2) LCHECK(&F[i], touch(&F[i]), "fmi2GetReal/fmi2SetReal (floor)", t);
                 double a = timed ? now() : 0.0;
                 LCHECK(&F[i], F[i].doStep(F[i].c, t, h, 1), "fmi2DoStep", t);
                 if (timed) F[i].step_s += now() - a, F[i].step_calls++;
@@ -293,6 +311,7 @@ int main(int argc, char **argv) {
             }
         }
         for (int i = 0; i < ni; i++) {
+            if (timed == 2) LCHECK(&F[i], touch(&F[i]), "fmi2GetReal/fmi2SetReal (floor)", t);
             double a = timed ? now() : 0.0;
             LCHECK(&F[i], F[i].doStep(F[i].c, t, h, 1), "fmi2DoStep", t);
             if (timed) F[i].step_s += now() - a, F[i].step_calls++;
