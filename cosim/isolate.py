@@ -54,8 +54,14 @@ def _child(master: Master, sink: _Sink, conn, progress: bool):
         os._exit(0)  # no atexit handlers, no second teardown of inherited state
 
 
-def run_isolated(master: Master, progress: bool = False) -> CosimResult:
-    """master.run() in a forked child; the same CosimResult, also when the child crashes."""
+def run_isolated(master: Master, progress: bool = False, while_running=None) -> CosimResult:
+    """master.run() in a forked child; the same CosimResult, also when the child crashes.
+
+    while_running(): called in this process once the child has started, for work of the parent's that
+    does not depend on the result (scenario.run imports and warms up matplotlib for the figures).  It
+    runs in the main thread, so nothing it starts is running when the parent forks again later; Ctrl-C
+    is held for the child meanwhile (on_sigint), and an exception it raises is ignored (whatever it
+    prepares is done again where it is needed, and fails there with a report)."""
     if not sys.platform.startswith("linux"):  # pragma: no cover - fork is the mechanism
         return master.run(progress=progress)
     nrec = master.K // master.record_every + 1 + (1 if master.K % master.record_every else 0)
@@ -76,6 +82,11 @@ def run_isolated(master: Master, progress: bool = False) -> CosimResult:
     try:
         proc.start()
         child.close()
+        if while_running is not None:
+            try:
+                while_running()
+            except Exception:
+                pass
         msg = None
         while msg is None:
             try:

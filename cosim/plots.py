@@ -4,10 +4,17 @@ Every recorded variable of an instance gets a panel (a vector's elements share o
 the axis and the instance in the title; data are decimated to at most `max_points` samples per curve
 (min/max per bucket, so peaks survive).  Figures are matplotlib `Figure` objects made without pyplot,
 so nothing here selects or changes a backend; PNGs are written to a temporary name and renamed.
+
+Also the machinery that draws a run's figures in forked processes while the parent writes the results
+(`draw_in_processes`, `Drawing`) and `warm_up`, which the parent calls while it waits for the
+simulation child, so that the drawing processes start with matplotlib loaded.
 """
 from __future__ import annotations
 
 import os
+import select
+import signal
+import struct
 import tempfile
 
 import numpy as np
@@ -115,13 +122,15 @@ def _groups(columns: list[str]) -> dict:
     return out
 
 
-def generic_figures(res, out_dir: str | None = None, max_panels: int = 12, title: str = "") -> list:
+def generic_figures(res, out_dir: str | None = None, max_panels: int = 12, title: str = "", only=None) -> list:
     """One figure per instance (at most max_panels variables each); returns the Figures, and writes
-    plot_<instance>.png into out_dir when given."""
+    plot_<instance>.png into out_dir when given.  only: the instances to draw (default: all)."""
     figs, paths = [], []
     if res.time.size == 0:
         return figs
     for inst, vars_ in _groups(res.columns).items():
+        if only is not None and inst not in only:
+            continue
         items = list(vars_.items())[:max_panels]
         rows = len(items)
         fig = new_figure(figsize=(8, 1.9 * rows + 0.8), layout="constrained")
@@ -142,3 +151,178 @@ def generic_figures(res, out_dir: str | None = None, max_panels: int = 12, title
         if out_dir:
             paths.append(save_figure(fig, os.path.join(out_dir, f"plot_{inst}.png")))
     return figs
+
+
+def start_generic_figures(res, out_dir: str, title: str = "", jobs: int = 2) -> "Drawing":
+    """generic_figures(res, out_dir) drawn by `jobs` forked processes (one figure per instance, the next
+    instance to whichever process is free); Drawing.wait() returns the paths of the plot_*.png written."""
+    os.makedirs(out_dir, exist_ok=True)
+
+    def listing():
+        return sorted(os.path.join(out_dir, f) for f in os.listdir(out_dir)
+                      if f.startswith("plot_") and f.endswith(".png"))
+
+    if res.time.size == 0:
+        return draw_in_processes(None, [], 0, listing)
+    return draw_in_processes(lambda inst: generic_figures(res, out_dir, title=title, only=(inst,)),
+                             list(_groups(res.columns)), jobs, listing, label=lambda inst: f"the figure of {inst}")
+
+
+# ---------------------------------------------------------------------------------------------
+# drawing in forked processes
+
+
+def warm_up() -> None:
+    """Import matplotlib and draw one small figure with a mathtext label into memory.  The parent of a run
+    calls this while it would wait idle for the simulation child (cosim/isolate.py): the drawing processes
+    forked afterwards inherit the imported modules (about 0.4 s), the loaded fonts and the mathtext parser
+    (about 0.05 s more in each process) instead of paying for them after the simulation.  Fonts are cached
+    per thread: this must run in the thread that forks the drawing processes (the main thread)."""
+    import io
+
+    fig = new_figure(figsize=(1.5, 1))
+    ax = fig.subplots()
+    ax.plot([0.0, 1.0], [0.0, 1.0], label="$x_1$")
+    ax.set_title("$\\dot q_1$ [rad/s]", fontsize=8)
+    ax.legend(fontsize=7)
+    fig.savefig(io.BytesIO(), format="png", dpi=20)
+
+
+class _RemoteTraceback(Exception):
+    """The traceback of an exception raised in a drawing process (the cause of the parent's error)."""
+
+    def __init__(self, tb: str):
+        super().__init__(tb)
+        self.tb = tb
+
+    def __str__(self):
+        return self.tb
+
+
+class Drawing:
+    """Figures being drawn by forked processes (draw_in_processes).  wait() blocks until they are done and
+    returns the paths written, or raises RuntimeError naming the figure that failed (its traceback as the
+    cause), or KeyboardInterrupt when a drawing process was interrupted; cancel() stops them.  One of the
+    two must be called (the processes are not reaped otherwise)."""
+
+    def __init__(self, procs: list, conns: list, listing):
+        self._procs, self._conns, self._listing = procs, conns, listing
+
+    def wait(self) -> list:
+        from multiprocessing.connection import wait as ready
+
+        errors = []
+        try:
+            while self._procs:
+                # each process sends one message as it ends (read before join: a full pipe would block
+                # it); EOF without one: it died (a signal, os._exit in a library)
+                for c in ready(self._conns):
+                    p = self._procs.pop(self._conns.index(c))
+                    self._conns.remove(c)
+                    try:
+                        msg = c.recv()
+                    except EOFError:
+                        msg = None
+                    p.join()
+                    c.close()
+                    if msg is None and p.exitcode != 0:
+                        errors.append((None, f"a drawing process ended with exit code {p.exitcode}", None))
+                    elif msg is not None:
+                        errors.append(msg)
+                if any(tb == _INTERRUPTED for _, _, tb in errors):
+                    self.cancel()  # the others were interrupted too, or are now
+                    raise KeyboardInterrupt  # a drawing process got the Ctrl-C (or SIGINT) meant for the run
+        except BaseException:  # Ctrl-C (or an error) in the parent while waiting: stop the others too
+            self.cancel()
+            raise
+        if errors:
+            what, message, tb = errors[0]
+            err = RuntimeError(f"drawing {what or 'the figures'} failed: {message}")
+            if tb:
+                raise err from _RemoteTraceback(tb)
+            raise err
+        return self._listing()
+
+    def cancel(self) -> None:
+        """Interrupt the processes still drawing and reap them.  SIGINT rather than SIGTERM: a figure being
+        saved then removes its temporary file (save_figure) instead of leaving it in the output folder."""
+        for p in self._procs:
+            if p.exitcode is None:
+                try:
+                    os.kill(p.pid, signal.SIGINT)
+                except OSError:
+                    pass
+        for p, c in zip(self._procs, self._conns):
+            p.join()
+            c.close()
+        self._procs = []
+
+
+_JOB = struct.Struct("I")  # a record of the queue of figures (draw_in_processes)
+_INTERRUPTED = "interrupted"  # what a drawing process sends in place of a traceback after a Ctrl-C
+
+
+def draw_in_processes(draw, keys: list, jobs: int, listing, label=lambda key: f"figure {key}") -> Drawing:
+    """Call draw(key) for every key in `jobs` forked processes and return at once: the caller works on
+    (writes the results) while the figures are drawn on the other cores.  The processes share the
+    caller's data copy-on-write (nothing is pickled) and take the next key as they finish one, so a slow
+    figure does not leave a process idle.  listing() gives Drawing.wait() the paths written; label(key)
+    names a figure in an error.  The processes are forked from the calling thread: call this from a
+    process with no other Python thread running."""
+    import multiprocessing as mp
+
+    # imported once here, inherited by the forks (0.4 s in each otherwise); a no-op after warm_up()
+    import matplotlib.backends.backend_agg  # noqa: F401
+    import matplotlib.figure  # noqa: F401
+
+    # The queue: records in a pipe, read one at a time by whichever process is free (GNU make's jobserver
+    # does the same).  A read of one record is atomic on Linux (the pipe is locked for each read), and a
+    # pipe needs no semaphore (multiprocessing.Value does: /dev/shm).  The queue is written whole before
+    # the forks, so it must fit in the smallest pipe buffer (PIPE_BUF): record r stands for keys[r::n].
+    n = min(len(keys), select.PIPE_BUF // _JOB.size)
+    rd, wr = os.pipe()
+    try:
+        os.write(wr, b"".join(_JOB.pack(r) for r in range(n)))
+    finally:
+        os.close(wr)  # no writer left: a process reading the empty queue gets EOF and ends
+    ctx = mp.get_context("fork")
+    drawing = Drawing([], [], listing)
+    try:
+        for _ in range(min(jobs, len(keys))):
+            recv, send = ctx.Pipe(duplex=False)
+            p = ctx.Process(target=_draw_worker, args=(draw, keys, n, label, rd, send), daemon=True)
+            try:
+                p.start()
+            finally:
+                send.close()
+            drawing._procs.append(p)
+            drawing._conns.append(recv)
+    except BaseException:  # a fork failed: stop the processes already drawing
+        drawing.cancel()
+        raise
+    finally:
+        os.close(rd)
+    return drawing
+
+
+def _draw_worker(draw, keys, n, label, queue: int, conn) -> None:
+    """A drawing process: draw the keys of the records it reads from the queue until it is empty; send None
+    when done, or (figure, message, traceback) for the first failure (the parent raises it: nothing is
+    swallowed)."""
+    import traceback
+
+    key = None
+    try:
+        while True:
+            rec = os.read(queue, _JOB.size)
+            if not rec:
+                break
+            for key in keys[_JOB.unpack(rec)[0]::n]:
+                draw(key)
+        conn.send(None)
+    except KeyboardInterrupt:  # Ctrl-C reaches the whole process group; the parent reports it as one
+        conn.send((None, "interrupted", _INTERRUPTED))
+    except BaseException as e:
+        conn.send((label(key) if key is not None else None, f"{type(e).__name__}: {e}", traceback.format_exc()))
+    finally:
+        conn.close()

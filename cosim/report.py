@@ -53,14 +53,21 @@ def paper_loops(sc, res, mds) -> dict:
     return out
 
 
-def apply_reports(sc, res, summary: dict, mds: dict, out_dir: str | None) -> dict:
-    """Fill summary["controllers"] (paper metrics per loop), draw figures into out_dir (None: none)."""
-    from ..robots.reference import metric_windows, summary_metrics
-
+def report_loops(sc, res, mds) -> dict:
+    """The paper loops the report covers (paper_loops; none unless report is "auto" or "paper"); a
+    ReportError when report = "paper" and the graph has none."""
     loops = paper_loops(sc, res, mds) if sc.report in ("auto", "paper") else {}
     if sc.report == "paper" and not loops:
         raise ReportError(f"{sc.path}: scenario.report = 'paper': the graph has no paper loop (a controller "
                           "with inputs q, qd, xd and outputs tau, z1 fed by a plant with outputs q, qd, tau_f, tau_bias)")
+    return loops
+
+
+def add_metrics(sc, res, summary: dict, loops: dict) -> None:
+    """summary["windows"] and summary["controllers"] (the paper metrics per loop, and the CVODES
+    reference's when the scenario asks for it)."""
+    from ..robots.reference import metric_windows, summary_metrics
+
     windows = metric_windows(sc.start_time, sc.stop_time)
     summary["windows"] = windows
     for c, sig in loops.items():
@@ -71,17 +78,35 @@ def apply_reports(sc, res, summary: dict, mds: dict, out_dir: str | None) -> dic
     if sc.reference and loops:
         for c, sig in loops.items():
             summary["controllers"][c]["reference_metrics"] = _reference(sc, c, sig, windows)
-    figures = []
-    if out_dir is not None and sc.report != "none" and res.time.size:
-        if loops:
-            from ..robots.report import paper_figures
 
-            figures = paper_figures({c: s for c, s in loops.items()}, out_dir)
-        else:
-            from .plots import generic_figures
 
-            generic_figures(res, out_dir, title=os.path.basename(sc.path))
-            figures = sorted(f for f in os.listdir(out_dir) if f.startswith("plot_") and f.endswith(".png"))
+def start_figures(sc, res, loops: dict, out_dir: str):
+    """Start drawing the report's figures into out_dir in forked processes (cosim/plots.py Drawing: its
+    wait() returns the paths), or None when there is nothing to draw."""
+    if sc.report == "none" or not res.time.size:
+        return None
+    if loops:
+        from ..robots.report import start_paper_figures
+
+        return start_paper_figures(loops, out_dir)
+    from .plots import start_generic_figures
+
+    return start_generic_figures(res, out_dir, title=os.path.basename(sc.path))
+
+
+def apply_reports(sc, res, summary: dict, mds: dict, out_dir: str | None) -> dict:
+    """Fill summary["controllers"] (paper metrics per loop), draw figures into out_dir (None: none) and
+    wait for them.  cosim/scenario.py run calls the steps itself, to write the results while the figures
+    are drawn."""
+    loops = report_loops(sc, res, mds)
+    drawing = start_figures(sc, res, loops, out_dir) if out_dir is not None else None
+    try:
+        add_metrics(sc, res, summary, loops)
+        figures = drawing.wait() if drawing is not None else []
+    except BaseException:
+        if drawing is not None:
+            drawing.cancel()
+        raise
     summary["figures"] = [os.path.basename(f) for f in figures]
     return loops
 

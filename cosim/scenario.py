@@ -619,14 +619,15 @@ def make_master(sc: Scenario, fmus: dict, record=None, compiled: bool = True, fi
 
 
 def simulate(sc: Scenario, fmus: dict, progress: bool = True, quiet: bool = False, isolate: bool = True,
-             compiled: bool = True, final: list | None = None) -> CosimResult:
+             compiled: bool = True, final: list | None = None, while_running=None) -> CosimResult:
     """Co-simulate the graph (FMUs already resolved and checked); writes nothing.  final: variables read
-    once at the end of the run (CosimResult.final)."""
+    once at the end of the run (CosimResult.final).  while_running(): the parent's own work while the
+    isolated child simulates (cosim/isolate.py; not called when isolate is False)."""
     master = make_master(sc, fmus, compiled=compiled, final=final)
     if isolate:
         from .isolate import run_isolated
 
-        res = run_isolated(master, progress=progress)
+        res = run_isolated(master, progress=progress, while_running=while_running)
     else:
         res = master.run(progress=progress, desc=os.path.basename(sc.path))
     if not quiet:
@@ -695,10 +696,13 @@ def run(path_or_scenario, out_dir: str | None = None, fmu_cache_dir: str | None 
             print(f"robofmu run: warning: {w}", file=sys.stderr)
     if out_dir is not None:
         R.start_run(out_dir, sc)
-    from .report import final_variables
+    from .plots import warm_up
+    from .report import add_metrics, final_variables, report_loops, start_figures
 
+    figures = out_dir is not None and plots and sc.report != "none"
+    # matplotlib is loaded while the child simulates (the parent would wait idle), not after it
     res = simulate(sc, fmus, progress=progress, quiet=quiet, isolate=isolate, compiled=compiled,
-                   final=final_variables(sc, mds))
+                   final=final_variables(sc, mds), while_running=warm_up if figures else None)
     if res.setup_failed and not res.interrupted:  # an FMU that cannot even be instantiated is bad input
         inst = sc.instances[res.setup_failed]
         if out_dir is not None:
@@ -707,12 +711,29 @@ def run(path_or_scenario, out_dir: str | None = None, fmu_cache_dir: str | None 
                             f"cannot be instantiated or initialized: {res.message}")
     summary = R.summary(sc, fmus, res)
     summary["warnings"] = step_warnings
-    loops = {}
-    from .report import apply_reports
-
-    loops = apply_reports(sc, res, summary, mds, out_dir if plots else None)
+    loops = report_loops(sc, res, mds)
+    # The figures are drawn in forked processes (on the other cores) while this process computes the
+    # metrics and writes the tables; summary.json, which lists the figures, stays "running" until both
+    # are done, and a figure that fails still fails the run (wait() raises).
+    drawing = start_figures(sc, res, loops, out_dir) if figures else None
+    tables = False
+    try:
+        add_metrics(sc, res, summary, loops)
+        if out_dir is not None:
+            R.write_tables(out_dir, res, summary, formats)
+            tables = True
+        summary["figures"] = [os.path.basename(f) for f in drawing.wait()] if drawing is not None else []
+    except BaseException as e:
+        if drawing is not None:
+            drawing.cancel()
+        if tables:  # the tables are written and valid: the summary says so, and why the figures are missing
+            summary["figures"] = []
+            summary["figures_error"] = ("interrupted (Ctrl-C) while drawing the figures"
+                                        if isinstance(e, KeyboardInterrupt) else f"{type(e).__name__}: {e}")
+            R.write_summary(out_dir, summary)
+        raise
     if out_dir is not None:
-        R.write_outputs(out_dir, res, summary, formats)
+        R.write_summary(out_dir, summary)
     if not quiet:
         print(R.summary_table(summary))
     return RunResult(sc, os.path.abspath(out_dir) if out_dir else "", res, summary, res.complete, fmus, loops)

@@ -15,7 +15,7 @@ import os
 
 import numpy as np
 
-from ..cosim.plots import decimate, new_figure, plain_log_ticks, save_figure
+from ..cosim.plots import decimate, draw_in_processes, new_figure, plain_log_ticks, save_figure
 
 STYLE = {"proposed": ("tab:blue", "-"), "comparison": ("tab:red", "--"), "model-based": ("tab:green", ":")}
 
@@ -52,11 +52,12 @@ def paper_figures(runs: dict, out_dir: str | None, jobs: int = 2, want=None) -> 
     """The paper's Figures 3-10 from signal dicts {label: signals} (for n joints: one tracking figure and one
     observer figure per joint); written as PNGs into out_dir (returns the paths), or returned as
     matplotlib Figures when out_dir is None.  Long series are decimated for drawing; with out_dir, `jobs`
-    forked processes draw the figures in parallel (want(number) selects a process's share)."""
+    forked processes draw the figures in parallel (start_paper_figures).  want(number): draw only the
+    figures it is true for (it is asked once per figure, in figure order)."""
     if out_dir is not None:
         os.makedirs(out_dir, exist_ok=True)
     if want is None and out_dir is not None and jobs > 1:
-        return _parallel(runs, out_dir, jobs)
+        return start_paper_figures(runs, out_dir, jobs).wait()
     want = want or (lambda num: True)
 
     def _save(fig, name):
@@ -227,30 +228,26 @@ def paper_figures(runs: dict, out_dir: str | None, jobs: int = 2, want=None) -> 
     return paths
 
 
-def _parallel(runs, out_dir, jobs):
-    """Draw the figures in `jobs` forked processes (the signals are shared copy-on-write); the parent
-    draws its share too, and returns every path in figure order."""
-    import multiprocessing as mp
+def start_paper_figures(runs: dict, out_dir: str, jobs: int = 2):
+    """paper_figures(runs, out_dir) in `jobs` forked processes, returning at once a cosim.plots.Drawing
+    whose wait() returns every path in figure order (and raises if a figure failed): the caller writes
+    the results meanwhile.  The processes share the signals copy-on-write and take the next figure as they
+    finish one."""
+    os.makedirs(out_dir, exist_ok=True)
+    nums = []
 
-    import matplotlib.backends.backend_agg  # noqa: F401 - imported once here, inherited by the forks (0.6 s each)
-    import matplotlib.figure  # noqa: F401
+    def note(num):  # a dry pass lists the figures paper_figures would draw for these runs, drawing none
+        nums.append(num)
+        return False
 
-    ctx = mp.get_context("fork")
-    procs = [ctx.Process(target=_draw_share, args=(runs, out_dir, jobs, k)) for k in range(1, jobs)]
-    for p in procs:
-        p.start()
-    paths = paper_figures(runs, out_dir, jobs=1, want=lambda num: num % jobs == 0)
-    for p in procs:
-        p.join()
-    bad = [p.exitcode for p in procs if p.exitcode != 0]
-    if bad:
-        raise RuntimeError(f"drawing figures failed in a worker (exit codes {bad})")
-    names = sorted(f for f in os.listdir(out_dir) if f.startswith("fig") and f.endswith(".png"))
-    return [os.path.join(out_dir, f) for f in names]
+    paper_figures(runs, None, jobs=1, want=note)
 
+    def listing():
+        return [os.path.join(out_dir, f) for f in sorted(os.listdir(out_dir))
+                if f.startswith("fig") and f.endswith(".png")]
 
-def _draw_share(runs, out_dir, jobs, k):
-    paper_figures(runs, out_dir, jobs=1, want=lambda num: num % jobs == k)
+    return draw_in_processes(lambda num: paper_figures(runs, out_dir, jobs=1, want=lambda k: k == num),
+                             nums, jobs, listing, label=lambda num: f"Figure {num}")
 
 
 def _legend(ax, **kw):
