@@ -6,15 +6,20 @@
     gauss-seidel-pc 0.2 ms, RK4 controllers)
 
 Each run is a fresh interpreter (`python bench/bench_run.py --driver ...`) that imports the CLI and
-calls `robofmu run SCENARIO --out DIR -q` through cosim/cli.py main, with timers wrapped around the
-stages it goes through:
+calls `robofmu -q run SCENARIO --out DIR` through cosim/cli.py main as the `robofmu` script does (from
+sys.argv, so the CLI may end the process itself), with timers wrapped around the stages it goes through:
   start-up     interpreter start (the process's wall time minus everything measured inside)
   imports      `import robofmu.cosim.cli` (imports made later, inside a stage, count in that stage)
   parse/prepare  parse_scenario + prepare (FMUs from the cache or built, model descriptions, checks)
   simulate     cosim.scenario.simulate (the forked child: instantiation, initialization, the loop)
-  results      summary, metrics (cosim/report.py apply_reports without the figures), results.parquet,
-               summary.json
-  figures      robots/report.py paper_figures (Figures 3-10, two forked drawing processes)
+  results      summary, the paper loops' signals and metrics (cosim/report.py report_loops, add_metrics),
+               results.parquet (results.py write_tables), summary.json (write_summary)
+  figures      starting the two forked drawing processes of Figures 3-10 (cosim/report.py start_figures)
+               and waiting for them (cosim/plots.py Drawing.wait); they draw while the parent works on
+               "results", so this is the drawing time the results did not cover
+(simulate includes the parent's matplotlib warm-up, cosim/plots.py warm_up, done while the child
+simulates.  Code from before the figures were drawn beside the results is timed by the names it had:
+apply_reports and write_outputs as results, paper_figures as figures.)
 warm: the default FMU cache (~/.cache/robofmu or $ROBOFMU_CACHE), already filled by one untimed run;
 cold: ROBOFMU_CACHE pointed at an empty folder, so the FMUs, the C stepper and the stability report are
 built in the run.  Rounds interleave warm and cold runs; per phase the median [min, max] over rounds
@@ -25,6 +30,7 @@ load average.  Under load the wall time stretches; the CPU time much less.
 from __future__ import annotations
 
 import argparse
+import atexit
 import json
 import os
 import shutil
@@ -55,7 +61,7 @@ def driver(scenario: str, out: str, result_file: str) -> None:
 
     t_imp = time.perf_counter()
     c_imp = cpu()
-    from robofmu.cosim import report, results, scenario as S
+    from robofmu.cosim import plots, report, results, scenario as S
     from robofmu.robots import report as rr
 
     acc = {"parse/prepare": 0.0, "simulate": 0.0, "results": 0.0, "figures": 0.0}
@@ -84,22 +90,37 @@ def driver(scenario: str, out: str, result_file: str) -> None:
     timed(S, "prepare", "parse/prepare")
     timed(S, "simulate", "simulate")
     timed(results, "summary", "results")
-    timed(results, "write_outputs", "results")
-    timed(report, "apply_reports", "results")
-    timed(rr, "paper_figures", "figures")  # runs inside apply_reports: taken out of "results" below
-    code = cli.main(["-q", "run", scenario, "--out", out])
-    t_end = time.perf_counter()
-    acc["results"] -= acc["figures"]
-    cacc["results"] -= cacc["figures"]
-    acc["imports"] = t_imp - t_in
-    cacc["imports"] = c_imp - c_in
-    acc["cpu"] = cacc
-    acc["cpu_inside"] = cpu() - c_in
-    acc["inside"] = t_end - t_in
-    acc["exit_code"] = code
-    acc["wall_in"] = wall_in
-    with open(result_file, "w") as fh:
-        json.dump(acc, fh)
+    overlapped = hasattr(report, "start_figures")
+    if overlapped:
+        for name in ("report_loops", "add_metrics"):
+            timed(report, name, "results")
+        for name in ("write_tables", "write_summary"):
+            timed(results, name, "results")
+        timed(report, "start_figures", "figures")
+        timed(plots.Drawing, "wait", "figures")
+    else:  # the code before the overlap: figures drawn inside apply_reports, then the results written
+        timed(results, "write_outputs", "results")
+        timed(report, "apply_reports", "results")
+        timed(rr, "paper_figures", "figures")  # runs inside apply_reports: taken out of "results" below
+    def finish():
+        """The timings, written by an atexit handler: the CLI, called as the `robofmu` script calls it,
+        may end the process itself after its atexit handlers (cli._end_process) instead of returning."""
+        t_end = time.perf_counter()
+        if not overlapped:
+            acc["results"] -= acc["figures"]
+            cacc["results"] -= cacc["figures"]
+        acc["imports"] = t_imp - t_in
+        cacc["imports"] = c_imp - c_in
+        acc["cpu"] = cacc
+        acc["cpu_inside"] = cpu() - c_in
+        acc["inside"] = t_end - t_in
+        acc["wall_in"] = wall_in
+        with open(result_file, "w") as fh:
+            json.dump(acc, fh)
+
+    atexit.register(finish)
+    sys.argv = ["robofmu", "-q", "run", scenario, "--out", out]
+    sys.exit(cli.main())
 
 
 def one_run(scenario: str, cache: str | None, tmp: str, i: int) -> dict:
@@ -119,11 +140,9 @@ def one_run(scenario: str, cache: str | None, tmp: str, i: int) -> dict:
     ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu_total = (ru1.ru_utime + ru1.ru_stime) - (ru0.ru_utime + ru0.ru_stime)
     if r.returncode:
-        raise SystemExit(f"run failed ({r.returncode}): {r.stderr[-3000:]}")
+        raise SystemExit(f"robofmu run exited with {r.returncode}: {r.stderr[-3000:]}")
     with open(res) as fh:
         d = json.load(fh)
-    if d["exit_code"] != 0:
-        raise SystemExit(f"robofmu run exited with {d['exit_code']}: {r.stderr[-2000:]}")
     d["total"] = wall
     d["cpu"]["total"] = cpu_total  # the whole process tree (every descendant was waited for)
     d["start-up"] = d["wall_in"] - t  # process start to the driver's first line

@@ -354,10 +354,47 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    from ..codegen.errors import RobofmuError
-
+    """argv None: the process's own command line (the `robofmu` script, python -m robofmu.cosim.cli); a
+    `run` then ends the process itself once everything is written (_end_process)."""
     ap = _parser()
     args = ap.parse_args(argv)
+    code = _main(args)
+    if argv is None and args.cmd == "run":
+        _end_process(code)
+    return code
+
+
+def _end_process(code: int) -> None:
+    """Exit without the interpreter's teardown: freeing the modules, arrays and matplotlib objects of a
+    paper run took about 0.2 s after everything was written.  Nothing is lost by skipping it: every output
+    file has been closed and renamed (results.atomic_write, plots.save_figure), the simulation and drawing
+    processes have been reaped (isolate.py, plots.Drawing), and the atexit handlers (logging, weakref
+    finalizers such as the extracted FMU folders of a Master, multiprocessing, matplotlib, PIL, pyarrow)
+    still run, here, in the order Python would run them.  Python joins non-daemon threads before its atexit
+    handlers; a run leaves none, and if one is alive the normal exit is taken instead.  What is skipped
+    (objects' __del__ at shutdown) does no work for `run`: FMUs are instantiated in the child process
+    only.  A failed flush of stdout exits 120, as Python does."""
+    import atexit
+    import threading
+
+    run_exitfuncs = getattr(atexit, "_run_exitfuncs", None)  # CPython's; elsewhere: the normal exit
+    if run_exitfuncs is None or threading.active_count() > 1:
+        return
+    run_exitfuncs()
+    try:
+        sys.stdout.flush()
+    except Exception:
+        code = 120
+    try:
+        sys.stderr.flush()
+    except Exception:
+        pass
+    os._exit(code)
+
+
+def _main(args) -> int:
+    from ..codegen.errors import RobofmuError
+
     _Out.level = 0 if args.quiet else (2 if args.verbose else 1)
     try:
         return args.func(args)
