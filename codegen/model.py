@@ -290,7 +290,7 @@ class Model:
         they share (an RBF network, z2, tau, M(q)^-1) is computed once.  A Co-Simulation FMU reads its
         outputs at (t, x, u) just before it steps from there; with this Function it computes both at
         once and the doStep that follows reuses x_next (fmu/c/rf_core.h).  Same operations as `output`
-        and `step`, so the same values bit for bit (tests/test_model.py).  None when there is nothing
+        and `step`, so the same values bit for bit (tests/test_fmu_reuse.py).  None when there is nothing
         to share (no outputs or no states)."""
         states, inputs, params, outputs = (self.of_kind(k) for k in ("state", "input", "parameter", "output"))
         if not outputs or not states:
