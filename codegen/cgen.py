@@ -100,14 +100,6 @@ def dense_function(f: ca.Function, name: str) -> ca.Function:
                        [f.name_out(i) for i in range(f.n_out())])
 
 
-def depends_on(f: ca.Function, i_in: int, i_out: int = 0) -> bool:
-    """Whether output i_out of `f` depends structurally on input i_in (True if CasADi cannot tell)."""
-    try:
-        return f.sparsity_jac(i_in, i_out).nnz() > 0
-    except RuntimeError:
-        return True
-
-
 def feedthrough(f: ca.Function, i_in: int, i_out: int = 0) -> tuple:
     """Per entry of input i_in of `f`: whether output i_out depends on it structurally (all True if unknown)."""
     try:
@@ -385,6 +377,6 @@ def generate_c(block: Block, directory: str, prefix: str, real: str = "double",
         real=real,
         work=work,
         input_hold=how,
-        step_uses_time=depends_on(block.step, 0),
+        step_uses_time=any(feedthrough(block.step, 0)),
         u_feeds_y=feedthrough(block.output, 2),
     )

@@ -119,27 +119,33 @@ def sc_reuse(d, n, h, seed):
     nu = sl.size(un)
     rng = np.random.default_rng(seed)
     reads = []
+
+    def plain(kind, u, t_, h_):  # set the inputs, step
+        S[kind].set(un, u)
+        S[kind].step(t_, h_)
+
+    def read_first(kind, u, t_, h_):  # set the inputs, read the outputs, step
+        S[kind].set(un, u)
+        S[kind].get(yn)
+        S[kind].step(t_, h_)
+
     for k in range(n):
         t = k * h
         uk = list(rng.uniform(-1.0, 1.0, nu))
         ul = [v + 0.1 for v in uk]
-        S["plain"].set(un, uk)
-        S["plain"].step(t, h)
+        plain("plain", uk, t, h)
         s = S["gs"]
         s.set(un, uk)
         reads.append([t, s.get(xn), uk, s.get(yn)])
         s.step(t, h)
         s = S["jacobi"]
         s.get(yn)
-        s.set(un, uk)
-        s.step(t, h)
+        plain("jacobi", uk, t, h)
         s = S["late"]
         s.set(un, uk)
         s.get(yn)
-        s.set(un, ul)
-        s.step(t, h)
-        S["late_ref"].set(un, ul)
-        S["late_ref"].step(t, h)
+        plain("late", ul, t, h)
+        plain("late_ref", ul, t, h)
         s = S["restore"]
         s.set(un, uk)
         s.get(yn)
@@ -148,29 +154,17 @@ def sc_reuse(d, n, h, seed):
         s.get(yn)
         s.restore(st)
         s.step(t, h)
-        s = S["halfh"]
-        s.set(un, uk)
-        s.get(yn)
-        s.step(t, h / 2)
-        s.get(yn)
-        s.step(t + h / 2, h / 2)
-        S["half_ref"].set(un, uk)
-        S["half_ref"].step(t, h / 2)
+        read_first("halfh", uk, t, h / 2)
+        S["halfh"].get(yn)
+        S["halfh"].step(t + h / 2, h / 2)
+        plain("half_ref", uk, t, h / 2)
         S["half_ref"].step(t + h / 2, h / 2)
         hv, tv = (h if k % 2 == 0 else h / 2), (k // 2) * 1.5 * h + (h if k % 2 else 0.0)
-        s = S["varh"]
-        s.set(un, uk)
-        s.get(yn)
-        s.step(tv, hv)
-        S["varh_ref"].set(un, uk)
-        S["varh_ref"].step(tv, hv)
+        read_first("varh", uk, tv, hv)
+        plain("varh_ref", uk, tv, hv)
         tj = t + (4e-10 if k % 2 == 0 else -4e-10)
-        s = S["jitter"]
-        s.set(un, uk)
-        s.get(yn)
-        s.step(tj, h)
-        S["jitter_ref"].set(un, uk)
-        S["jitter_ref"].step(tj, h)
+        read_first("jitter", uk, tj, h)
+        plain("jitter_ref", uk, tj, h)
         for kk in kinds:
             X[kk].append(S[kk].get(xn))
     return {"x": X, "reads": reads}
