@@ -10,6 +10,13 @@ Layout of the archive (FMI 2.0 / FMI 3.0):
 The build happens in a temporary directory; the zip is written to a temporary file next to the
 target and renamed onto it, so a failed build never leaves a half-written .fmu.
 
+The FMI wrapper (fmi2_wrapper.c or fmi3_wrapper.c with rf_core.h) knows a model only through the
+descriptor that model.c defines (fmu/c/robofmu_model.h), so its object file is the same for every
+model: it is compiled once per wrapper source, compiler and flags into the object cache
+($ROBOFMU_CACHE/../objects or ~/.cache/robofmu/objects) and linked into every binary; a build compiles
+only model.c and the CasADi C.  The sources/ folder of the FMU still holds everything an importer
+needs to compile the binary itself.
+
 GUID (FMI 3.0: instantiationToken): uuid from sha256 over the modelDescription.xml (with a
 placeholder GUID and a placeholder generationDateAndTime) and every generated or copied source
 file, so rebuilding the same model gives the same GUID and any change (a parameter default, a
@@ -17,6 +24,7 @@ Function, the wrapper, the default experiment) gives a new one.  The build date 
 """
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import os
 import platform
@@ -112,9 +120,69 @@ def _run(cmd: list[str], cwd: str) -> subprocess.CompletedProcess:
     return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True)
 
 
+def object_cache_dir() -> str:
+    """Where compiled wrapper objects are kept: beside the FMU cache ($ROBOFMU_CACHE/../objects), else
+    ~/.cache/robofmu/objects."""
+    env = os.environ.get("ROBOFMU_CACHE")
+    base = os.path.dirname(os.path.abspath(env)) if env else os.path.join(os.path.expanduser("~"), ".cache", "robofmu")
+    return os.path.join(base, "objects")
+
+
+def _compile_error(cmd: list[str], r: subprocess.CompletedProcess) -> FmuBuildError:
+    return FmuBuildError(f"compiling {cmd[-3]} failed (exit {r.returncode}): {' '.join(cmd)}", r.stderr, cmd)
+
+
+def wrapper_object(fmi_version: int = 2, extra_cflags: list[str] | None = None) -> tuple[str, str]:
+    """(path, compiler stderr) of the compiled FMI wrapper of `fmi_version` for these flags.
+
+    The object does not depend on the model (RF_PRECOMPILED: it reaches the model through the
+    descriptor rf_model), so it is compiled once per compiler, flags and wrapper sources (the key
+    hashes them all) and kept in object_cache_dir().  Concurrent builds serialize on a lock file per
+    key; the object is written to a temporary name and renamed, so a reader never sees half of one.
+    The stderr is that of the compile that made it (kept beside it), so warnings are never lost."""
+    flags = CFLAGS + list(extra_cflags or []) + ["-DRF_PRECOMPILED"]
+    hdir = fmi_header_dir(fmi_version)
+    h = hashlib.sha256()
+    h.update("\0".join([CC, *flags]).encode())
+    for d, f in [(C_DIR, WRAPPERS[fmi_version]), *((C_DIR, f) for f in COMMON_C_FILES),
+                 *((hdir, f) for f in HEADERS[fmi_version])]:
+        with open(os.path.join(d, f), "rb") as fh:
+            h.update(f.encode() + b"\0" + fh.read())
+    key = h.hexdigest()[:20]
+    d = object_cache_dir()
+    os.makedirs(d, exist_ok=True)
+    obj = os.path.join(d, f"{os.path.splitext(WRAPPERS[fmi_version])[0]}-{key}.o")
+    log = obj + ".stderr"
+    with open(obj + ".lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (os.path.isfile(obj) and os.path.isfile(log)):
+            fd, tmp = tempfile.mkstemp(dir=d, suffix=".o.part")
+            os.close(fd)
+            try:
+                cmd = [CC, *flags, "-I", C_DIR, "-I", hdir, "-c", os.path.join(C_DIR, WRAPPERS[fmi_version]),
+                       "-o", tmp]
+                try:
+                    r = _run(cmd, d)
+                except FileNotFoundError as e:
+                    raise FmuBuildError(f"C compiler {CC!r} not found (set ROBOFMU_CC)") from e
+                if r.returncode != 0:
+                    raise _compile_error(cmd, r)
+                with open(log + ".part", "w", encoding="utf-8") as fh:
+                    fh.write(r.stderr)
+                os.replace(tmp, obj)
+                os.replace(log + ".part", log)
+            finally:
+                if os.path.exists(tmp):
+                    os.unlink(tmp)
+    with open(log, encoding="utf-8") as fh:
+        return obj, fh.read()
+
+
 def compile_sources(src_dir: str, c_files: list[str], casadi_files: list[str], out_so: str, obj_dir: str,
-                    extra_cflags: list[str] | None = None, jobs: int = 2) -> str:
-    """Compile `c_files` (names in src_dir) in parallel and link `out_so`; returns the compiler stderr."""
+                    extra_cflags: list[str] | None = None, jobs: int = 2, objects=None) -> str:
+    """Compile `c_files` (names in src_dir) in parallel and link them with the compiled `objects` into
+    `out_so`; returns the compiler stderr.  objects: object file paths, or a function called after the
+    compiles that returns [(path, compiler stderr)] (the shared wrapper, compiled on first use)."""
     extra = list(extra_cflags or [])
     os.makedirs(obj_dir, exist_ok=True)
     cmds = []
@@ -132,8 +200,10 @@ def compile_sources(src_dir: str, c_files: list[str], casadi_files: list[str], o
         if r.stderr:
             log.append(r.stderr)
         if r.returncode != 0:
-            raise FmuBuildError(f"compiling {cmd[-3]} failed (exit {r.returncode}): {' '.join(cmd)}", r.stderr, cmd)
-    objs = [c[-1] for c in cmds]
+            raise _compile_error(cmd, r)
+    more = objects() if callable(objects) else [(o, "") for o in objects or []]
+    log += [err for _, err in more if err]
+    objs = [c[-1] for c in cmds] + [o for o, _ in more]
     link = [CC, *LDFLAGS, "-o", out_so, *objs, *LIBS]
     r = _run(link, src_dir)
     if r.stderr:
@@ -232,7 +302,12 @@ def build_fmu(block: Block, fmu_path: str, model_identifier: str | None = None, 
             fh.write(spec.model_description_xml(guid, c_files, fmi_version))
         t1 = time.perf_counter()
         so = os.path.join(bindir, mid + ".so")
-        warnings = compile_sources(src, c_files, [casadi_c_name], so, os.path.join(tmp, "obj"), extra_cflags, jobs)
+        # the model's C with RF_PRECOMPILED (no per-model renaming), linked with the shared wrapper object
+        # (compiled now if this is the first build with these flags; the model's C goes first, so that a
+        # concurrent build that is compiling the wrapper is likely done when this one needs it)
+        model_flags = list(extra_cflags or []) + ["-DRF_PRECOMPILED"]
+        warnings = compile_sources(src, ["model.c", casadi_c_name], [casadi_c_name], so, os.path.join(tmp, "obj"),
+                                   model_flags, jobs, objects=lambda: [wrapper_object(fmi_version, extra_cflags)])
         t2 = time.perf_counter()
         fd, tmp_zip = tempfile.mkstemp(prefix=f".{mid}_", suffix=".fmu.part", dir=out_dir)
         os.close(fd)
@@ -251,6 +326,8 @@ def build_fmu(block: Block, fmu_path: str, model_identifier: str | None = None, 
                 shutil.rmtree(kept)
             shutil.copytree(root, kept)
             shutil.copytree(os.path.join(tmp, "obj"), os.path.join(kept, "obj"))
+            shutil.copyfile(wrapper_object(fmi_version, extra_cflags)[0],
+                            os.path.join(kept, "obj", os.path.splitext(wrapper)[0] + ".o"))
         c_bytes = sum(os.path.getsize(os.path.join(src, f)) for f in
                       (casadi_c_name, os.path.basename(gen.h_file), "model.c", "model.h"))
         return BuildResult(

@@ -228,6 +228,42 @@ def test_wrapper_and_glue_compile_without_any_suppression(toys, tmp_path):
         assert r.returncode == 0, r.stderr
 
 
+def _undefined_symbols(obj: str) -> set[str]:
+    out = subprocess.run(["nm", "-u", obj], capture_output=True, text=True, check=True).stdout
+    return {line.split()[-1] for line in out.splitlines() if line.strip()}
+
+
+def test_wrapper_object_compiled_once_and_model_free(tmp_path, monkeypatch):
+    """The FMI wrapper reaches a model only through the descriptor rf_model (fmu/c/robofmu_model.h), so
+    fmu/build.py compiles it once per flags and links that one object into FMUs of other sizes; two
+    processes that need it at the same moment compile it once and both get a complete object."""
+    from robofmu.fmu.build import build_fmu, object_cache_dir, wrapper_object
+
+    monkeypatch.setenv("ROBOFMU_CACHE", str(tmp_path / "fmus"))
+    flags = ["-Werror"]
+    obj, err = wrapper_object(2, flags)
+    assert err == "" and os.path.dirname(obj) == object_cache_dir() == str(tmp_path / "objects")
+    und = _undefined_symbols(obj)
+    assert "rf_model" in und  # the model is reached through the descriptor only ...
+    assert not [s for s in und if "rf_" in s and s != "rf_model"]  # ... and nothing else of a model
+    stamp = os.stat(obj).st_mtime_ns
+    for blk in (tb.toy_plant(), tb.toy_controller(), tb.toy_source()):  # nx 4, 12, 0
+        build_fmu(blk, str(tmp_path / f"{blk.name}.fmu"), extra_cflags=flags)
+    assert wrapper_object(2, flags)[0] == obj and os.stat(obj).st_mtime_ns == stamp
+    objs = sorted(f for f in os.listdir(object_cache_dir()) if f.endswith(".o"))
+    assert objs == [os.path.basename(obj)]  # one compile for three models
+    other, _ = wrapper_object(2, ["-O1"])
+    assert other != obj and wrapper_object(3, flags)[0] not in (obj, other)  # flags and version are keys
+    code = ("import sys; from robofmu.fmu.build import wrapper_object; "
+            "print(wrapper_object(2, ['-O0'])[0])")
+    procs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True,
+                              env={**os.environ, "ROBOFMU_CACHE": str(tmp_path / "fmus")}) for _ in range(2)]
+    paths = {p.communicate()[0].strip() for p in procs}
+    assert all(p.returncode == 0 for p in procs) and len(paths) == 1
+    assert "rf_model" in _undefined_symbols(paths.pop())
+    assert not [f for f in os.listdir(object_cache_dir()) if ".part" in f]
+
+
 def test_only_fmi2_symbols_exported(toys):
     so = os.path.join(toys["ctrl"]["dir"], "binaries", "linux64", "toy_ctrl.so")
     out = subprocess.run(["nm", "-D", "--defined-only", so], capture_output=True, text=True, check=True).stdout

@@ -2,9 +2,10 @@
  * fmi2_wrapper.c - generic FMI 2.0 wrapper of robofmu: Co-Simulation and Model Exchange.
  *
  * One hand-written file shared by every robofmu FMU.  The model itself is reached only
- * through robofmu_model.h (value-reference tables, start values, rf_init/rf_output/rf_deriv/
- * rf_step/... into the CasADi C), implemented by the generated model.c of each FMU; the
- * evaluation logic shared with fmi3_wrapper.c is in rf_core.h.
+ * through the descriptor rf_model of robofmu_model.h (sizes, value-reference tables, start values,
+ * init/output/deriv/step/... into the CasADi C), defined by the generated model.c of each FMU; the
+ * evaluation logic shared with fmi3_wrapper.c is in rf_core.h.  Nothing here depends on the model at
+ * compile time: robofmu compiles this file once and links the object into every FMI 2.0 binary.
  *
  * Design:
  *   - the allowed states of every FMI function are bit masks (MASK_fmi2...), checked in one
@@ -13,7 +14,7 @@
  *   - every failure is logged with the function name, the variable (if any) and the reason;
  *   - memory only through the importer's allocateMemory/freeMemory; no mutable globals;
  *   - everything that defines the simulation state lives in rf_data_t, so that an FMU state
- *     (fmi2GetFMUstate) is a plain copy of it and serialization is header + raw bytes;
+ *     (fmi2GetFMUstate) is a copy of it (rf_data_copy) and serialization is header + raw bytes;
  *   - the per-call log (category logCalls) costs one flag test unless it was asked for by name.
  *
  * Usage errors (wrong state, bad argument, unknown value reference, illegal set) return
@@ -139,16 +140,19 @@ static const unsigned int rf_category_bits[RF_N_CATEGORIES] = {
 #define RF_INSTANCE_MAGIC 0x52464d49u /* "RFMI" */
 #define RF_FMUSTATE_MAGIC 0x52464d53u /* "RFMS" */
 
+/* an FMU state: allocated with its RF_DATA_DOUBLES values right behind the struct */
 typedef struct {
     unsigned int magic;
     unsigned int pad_;
     rf_data_t d;
 } rf_fmustate_t;
 
+/* an instance: allocated with its vectors right behind the struct (rf_core_instance_bytes) */
 typedef struct {
     unsigned int magic;
     unsigned int log_mask;
     rf_data_t d;
+    rf_data_t tmp;   /* a deserialized state before it is checked (scratch) */
     rf_work_t work;  /* CasADi work area (scratch, not part of the FMU state) */
     rf_scratch_t s;  /* scratch vectors */
     fmi2CallbackLogger logger;
@@ -385,7 +389,7 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
                               fmi2String fmuResourceLocation, const fmi2CallbackFunctions *functions,
                               fmi2Boolean visible, fmi2Boolean loggingOn) {
     rf_instance_t *S;
-    size_t len;
+    size_t len, bytes;
     (void)fmuResourceLocation; /* the FMU has no resources */
     (void)visible;
     if (!functions) return NULL; /* no logger to report to */
@@ -403,23 +407,25 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     if (fmuType != fmi2CoSimulation && fmuType != fmi2ModelExchange) {
         rf_log_cb(functions, instanceName, fmi2Error, "fmi2Instantiate",
                   "fmuType = %d: model %s supports fmi2ModelExchange (%d) and fmi2CoSimulation (%d)",
-                  (int)fmuType, RF_MODEL_IDENTIFIER_STR, (int)fmi2ModelExchange, (int)fmi2CoSimulation);
+                  (int)fmuType, rf_model.identifier, (int)fmi2ModelExchange, (int)fmi2CoSimulation);
         return NULL;
     }
-    if (!fmuGUID || strcmp(fmuGUID, RF_GUID) != 0) {
+    if (!fmuGUID || strcmp(fmuGUID, rf_model.guid) != 0) {
         rf_log_cb(functions, instanceName, fmi2Error, "fmi2Instantiate",
                   "GUID mismatch: the importer passed %s but this binary of %s has GUID %s",
-                  fmuGUID ? fmuGUID : "NULL", RF_MODEL_IDENTIFIER_STR, RF_GUID);
+                  fmuGUID ? fmuGUID : "NULL", rf_model.identifier, rf_model.guid);
         return NULL;
     }
-    S = (rf_instance_t *)functions->allocateMemory(1, sizeof(rf_instance_t));
+    bytes = sizeof(rf_instance_t) + rf_core_instance_bytes();
+    S = (rf_instance_t *)functions->allocateMemory(1, bytes);
     len = strlen(instanceName);
     if (!S) {
         rf_log_cb(functions, instanceName, fmi2Error, "fmi2Instantiate", "allocateMemory(1, %lu) failed",
-                  (unsigned long)sizeof(rf_instance_t));
+                  (unsigned long)bytes);
         return NULL;
     }
-    memset(S, 0, sizeof *S);
+    memset(S, 0, bytes);
+    rf_core_bind(&S->d, &S->tmp, &S->s, &S->work, S + 1);
     S->instance_name = (char *)functions->allocateMemory(len + 1, 1);
     if (!S->instance_name) {
         functions->freeMemory(S);
@@ -435,8 +441,8 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     S->magic = RF_INSTANCE_MAGIC;
     rf_set_start_values(S, fmuType == fmi2CoSimulation ? RF_TYPE_CS : RF_TYPE_ME);
     rf_log(S, fmi2OK, RF_LOG_EVENTS, "fmi2Instantiate", "instantiated %s for %s (GUID %s, %d states, %d inputs, "
-           "%d parameters, %d outputs)", RF_MODEL_IDENTIFIER_STR, rf_type_name(S->d.fmu_type), RF_GUID, RF_NX, RF_NU,
-           RF_NP, RF_NY);
+           "%d parameters, %d outputs)", rf_model.identifier, rf_type_name(S->d.fmu_type), rf_model.guid, rf_model.nx, rf_model.nu,
+           rf_model.np, rf_model.ny);
     return (fmi2Component)S;
 }
 
@@ -532,9 +538,9 @@ static fmi2Status rf_check_vrs(rf_instance_t *S, const char *fname, const fmi2Va
         return fmi2Error;
     }
     for (i = 0; i < nvr; i++) {
-        if (vr[i] >= (fmi2ValueReference)RF_NVARS) {
+        if (vr[i] >= (fmi2ValueReference)rf_model.nvars) {
             RF_ERR(fname, "unknown value reference %u (vr[%lu]); this FMU has Real variables 0..%d", vr[i],
-                     (unsigned long)i, RF_NVARS - 1);
+                     (unsigned long)i, rf_model.nvars - 1);
             return fmi2Error;
         }
     }
@@ -547,7 +553,7 @@ fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
     RF_BEGIN(fmi2GetReal);
     CALL(rf_check_vrs(S, "fmi2GetReal", vr, nvr, value));
     for (i = 0; i < nvr; i++) {
-        const rf_var_t *v = &rf_vars[vr[i]];
+        const rf_var_t *v = &rf_model.vars[vr[i]];
         CALL(rf_core_get(S, "fmi2GetReal", v->array, v->index, &value[i]));
     }
 END:
@@ -590,7 +596,7 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
     before_init = (S->d.machine_state & (RF_Instantiated | RF_InitializationMode)) != 0;
     /* check everything first: a rejected call stores nothing */
     for (i = 0; i < nvr; i++) {
-        const rf_var_t *v = &rf_vars[vr[i]];
+        const rf_var_t *v = &rf_model.vars[vr[i]];
         if (!rf_settable(S, v, "fmi2SetReal")) return fmi2Error;
         if (!isfinite(value[i])) {
             RF_ERR("fmi2SetReal", "Variable %s: value %g is not finite; value not stored", v->name, value[i]);
@@ -598,7 +604,7 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
         }
     }
     for (i = 0; i < nvr; i++) {
-        const rf_var_t *v = &rf_vars[vr[i]];
+        const rf_var_t *v = &rf_model.vars[vr[i]];
         switch (v->array) {
         case RF_ARRAY_U: S->d.u[v->index] = value[i]; break;
         case RF_ARRAY_P: S->d.p[v->index] = value[i]; break;
@@ -675,6 +681,20 @@ static rf_fmustate_t *rf_as_state(rf_instance_t *S, const char *fname, fmi2FMUst
     return st;
 }
 
+/* a new FMU state with room for its values (NULL after logging if out of memory) */
+static rf_fmustate_t *rf_new_state(rf_instance_t *S, const char *fname) {
+    size_t bytes = sizeof(rf_fmustate_t) + sizeof(double) * RF_DATA_DOUBLES;
+    rf_fmustate_t *st = (rf_fmustate_t *)S->allocate_memory(1, bytes);
+    if (!st) {
+        RF_ERR(fname, "allocateMemory(1, %lu) failed", (unsigned long)bytes);
+        return NULL;
+    }
+    memset(st, 0, bytes);
+    rf_data_bind(&st->d, (double *)(void *)(st + 1));
+    st->magic = RF_FMUSTATE_MAGIC;
+    return st;
+}
+
 static int rf_is_single_state(unsigned int s) { return s != 0 && (s & (s - 1)) == 0 && s < (1u << RF_N_STATES); }
 
 /* is `d` a state this instance may take (same interface type, a state that type has)? */
@@ -703,14 +723,9 @@ fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
         st = rf_as_state(S, "fmi2GetFMUstate", *FMUstate);
         if (!st) return fmi2Error;
     } else {
-        st = (rf_fmustate_t *)S->allocate_memory(1, sizeof(rf_fmustate_t));
-        if (!st) {
-            RF_ERR("fmi2GetFMUstate", "allocateMemory(1, %lu) failed", (unsigned long)sizeof(rf_fmustate_t));
-            return fmi2Error;
-        }
+        st = rf_new_state(S, "fmi2GetFMUstate");
+        if (!st) return fmi2Error;
     }
-    memset(st, 0, sizeof *st);
-    st->magic = RF_FMUSTATE_MAGIC;
     rf_core_save_state(&st->d, &S->d);
     *FMUstate = (fmi2FMUstate)st;
     return fmi2OK;
@@ -771,7 +786,6 @@ fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate FMUstate, fmi2Byt
 
 fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedState[], size_t size,
                                    fmi2FMUstate *FMUstate) {
-    rf_data_t d;
     rf_fmustate_t *st;
     const char *fname = "fmi2DeSerializeFMUstate";
     RF_BEGIN(fmi2DeSerializeFMUstate);
@@ -779,21 +793,18 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedSta
         RF_ERR(fname, "%s is NULL", serializedState ? "FMUstate" : "serializedState");
         return fmi2Error;
     }
-    if (rf_core_deserialize(S, fname, (const unsigned char *)serializedState, size, &d) != RF_OK) return fmi2Error;
-    if (!rf_state_fits(S, fname, &d)) return fmi2Error;
+    if (rf_core_deserialize(S, fname, (const unsigned char *)serializedState, size, &S->tmp) != RF_OK) {
+        return fmi2Error;
+    }
+    if (!rf_state_fits(S, fname, &S->tmp)) return fmi2Error;
     if (*FMUstate) {
         st = rf_as_state(S, fname, *FMUstate);
         if (!st) return fmi2Error;
     } else {
-        st = (rf_fmustate_t *)S->allocate_memory(1, sizeof(rf_fmustate_t));
-        if (!st) {
-            RF_ERR(fname, "allocateMemory(1, %lu) failed", (unsigned long)sizeof(rf_fmustate_t));
-            return fmi2Error;
-        }
+        st = rf_new_state(S, fname);
+        if (!st) return fmi2Error;
     }
-    memset(st, 0, sizeof *st);
-    st->magic = RF_FMUSTATE_MAGIC;
-    rf_core_save_state(&st->d, &d);
+    rf_core_save_state(&st->d, &S->tmp);
     *FMUstate = (fmi2FMUstate)st;
     return fmi2OK;
 }
@@ -822,12 +833,12 @@ fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReferenc
     }
     for (i = 0; i < nUnknown; i++) {
         const rf_var_t *v;
-        if (vUnknown_ref[i] >= (fmi2ValueReference)RF_NVARS) {
+        if (vUnknown_ref[i] >= (fmi2ValueReference)rf_model.nvars) {
             RF_ERR(fname, "unknown value reference %u (vUnknown_ref[%lu]); this FMU has Real variables 0..%d",
-                     vUnknown_ref[i], (unsigned long)i, RF_NVARS - 1);
+                     vUnknown_ref[i], (unsigned long)i, rf_model.nvars - 1);
             return fmi2Error;
         }
-        v = &rf_vars[vUnknown_ref[i]];
+        v = &rf_model.vars[vUnknown_ref[i]];
         if (!(v->array == RF_ARRAY_Y || v->array == RF_ARRAY_D || (init_mode && v->array == RF_ARRAY_X))) {
             RF_ERR(fname, "vUnknown_ref[%lu] = %u: Variable %s is %s, not an unknown in state %s (unknowns: outputs "
                      "and state derivatives der(x.*)%s)", (unsigned long)i, vUnknown_ref[i], v->name, rf_kind_name(v),
@@ -837,12 +848,12 @@ fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReferenc
     }
     for (i = 0; i < nKnown; i++) {
         const rf_var_t *v;
-        if (vKnown_ref[i] >= (fmi2ValueReference)RF_NVARS) {
+        if (vKnown_ref[i] >= (fmi2ValueReference)rf_model.nvars) {
             RF_ERR(fname, "unknown value reference %u (vKnown_ref[%lu]); this FMU has Real variables 0..%d",
-                     vKnown_ref[i], (unsigned long)i, RF_NVARS - 1);
+                     vKnown_ref[i], (unsigned long)i, rf_model.nvars - 1);
             return fmi2Error;
         }
-        v = &rf_vars[vKnown_ref[i]];
+        v = &rf_model.vars[vKnown_ref[i]];
         if (init_mode ? !(v->array == RF_ARRAY_U || v->array == RF_ARRAY_P)
                       : !(v->array == RF_ARRAY_U || v->array == RF_ARRAY_X)) {
             RF_ERR(fname, "vKnown_ref[%lu] = %u: Variable %s is %s, not a known in state %s (knowns: %s)",
@@ -857,7 +868,7 @@ fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReferenc
     }
     rf_core_clear_seeds(S);
     for (i = 0; i < nKnown; i++) {
-        const rf_var_t *v = &rf_vars[vKnown_ref[i]];
+        const rf_var_t *v = &rf_model.vars[vKnown_ref[i]];
         switch (v->array) {
         case RF_ARRAY_U: S->s.su[v->index] += dvKnown[i]; break;
         case RF_ARRAY_P: S->s.sp[v->index] += dvKnown[i]; break;
@@ -866,7 +877,7 @@ fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReferenc
     }
     CALL(rf_core_jvp(S, fname, init_mode));
     for (i = 0; i < nUnknown; i++) {
-        const rf_var_t *v = &rf_vars[vUnknown_ref[i]];
+        const rf_var_t *v = &rf_model.vars[vUnknown_ref[i]];
         dvUnknown[i] = rf_core_sensitivity(S, v->array, v->index);
     }
 END:
@@ -889,12 +900,12 @@ fmi2Status fmi2SetRealInputDerivatives(fmi2Component c, const fmi2ValueReference
     }
     for (i = 0; i < nvr; i++) {
         const rf_var_t *v;
-        if (vr[i] >= (fmi2ValueReference)RF_NVARS) {
+        if (vr[i] >= (fmi2ValueReference)rf_model.nvars) {
             RF_ERR(fname, "unknown value reference %u (vr[%lu]); this FMU has Real variables 0..%d", vr[i],
-                     (unsigned long)i, RF_NVARS - 1);
+                     (unsigned long)i, rf_model.nvars - 1);
             return fmi2Error;
         }
-        v = &rf_vars[vr[i]];
+        v = &rf_model.vars[vr[i]];
         if (v->array != RF_ARRAY_U) {
             RF_ERR(fname, "Variable %s (vr %u) is %s: only inputs have derivatives to set; nothing stored", v->name,
                      vr[i], rf_kind_name(v));
@@ -910,7 +921,7 @@ fmi2Status fmi2SetRealInputDerivatives(fmi2Component c, const fmi2ValueReference
             return fmi2Error;
         }
     }
-    for (i = 0; i < nvr; i++) S->d.du[rf_vars[vr[i]].index] = value[i];
+    for (i = 0; i < nvr; i++) S->d.du[rf_model.vars[vr[i]].index] = value[i];
     rf_core_update_du_flag(&S->d);
     return fmi2OK;
 }
@@ -928,27 +939,27 @@ fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReferenc
     }
     for (i = 0; i < nvr; i++) {
         const rf_var_t *v;
-        if (vr[i] >= (fmi2ValueReference)RF_NVARS) {
+        if (vr[i] >= (fmi2ValueReference)rf_model.nvars) {
             RF_ERR(fname, "unknown value reference %u (vr[%lu]); this FMU has Real variables 0..%d", vr[i],
-                     (unsigned long)i, RF_NVARS - 1);
+                     (unsigned long)i, rf_model.nvars - 1);
             return fmi2Error;
         }
-        v = &rf_vars[vr[i]];
+        v = &rf_model.vars[vr[i]];
         if (v->array != RF_ARRAY_Y) {
             RF_ERR(fname, "Variable %s (vr %u) is %s, not an output", v->name, vr[i], rf_kind_name(v));
             return fmi2Error;
         }
-        if (order[i] != 1 || RF_MAX_OUTPUT_DER_ORDER < 1) {
+        if (order[i] != 1 || rf_model.max_output_der_order < 1) {
             RF_ERR(fname, "Variable %s: derivative order %d is not available (maxOutputDerivativeOrder = %d%s)",
-                     v->name, (int)order[i], RF_MAX_OUTPUT_DER_ORDER,
-                     RF_MAX_OUTPUT_DER_ORDER < 1 ? ": a sampled model's outputs are constant between samples" : "");
+                     v->name, (int)order[i], rf_model.max_output_der_order,
+                     rf_model.max_output_der_order < 1 ? ": a sampled model's outputs are constant between samples" : "");
             return fmi2Error;
         }
     }
     CALL(rf_core_output_derivatives(S, fname));
     for (i = 0; i < nvr; i++) {
-        value[i] = S->s.ydot[rf_vars[vr[i]].index];
-        if (rf_core_check_output_derivative(S, fname, rf_vars[vr[i]].index) != RF_OK) status = fmi2Warning;
+        value[i] = S->s.ydot[rf_model.vars[vr[i]].index];
+        if (rf_core_check_output_derivative(S, fname, rf_model.vars[vr[i]].index) != RF_OK) status = fmi2Warning;
     }
 END:
     return status;
@@ -1089,8 +1100,8 @@ fmi2Status fmi2SetTime(fmi2Component c, fmi2Real time) {
 }
 
 static fmi2Status rf_check_nx(rf_instance_t *S, const char *fname, const void *x, size_t nx, const char *what) {
-    if (nx != (size_t)RF_NX) {
-        RF_ERR(fname, "%s = %lu, but this FMU has %d continuous states", what, (unsigned long)nx, RF_NX);
+    if (nx != (size_t)rf_model.nx) {
+        RF_ERR(fname, "%s = %lu, but this FMU has %d continuous states", what, (unsigned long)nx, rf_model.nx);
         return fmi2Error;
     }
     if (nx > 0 && !x) {
@@ -1149,6 +1160,6 @@ END:
 fmi2Status fmi2GetNominalsOfContinuousStates(fmi2Component c, fmi2Real x_nominal[], size_t nx) {
     RF_BEGIN_ME(fmi2GetNominalsOfContinuousStates);
     if (rf_check_nx(S, "fmi2GetNominalsOfContinuousStates", x_nominal, nx, "nx") != fmi2OK) return fmi2Error;
-    if (nx > 0) memcpy(x_nominal, rf_x_nominal, sizeof(double) * nx);
+    if (nx > 0) memcpy(x_nominal, rf_model.x_nominal, sizeof(double) * nx);
     return fmi2OK;
 }

@@ -1,9 +1,10 @@
 /*
  * fmi3_wrapper.c - generic FMI 3.0 wrapper of robofmu: Co-Simulation and Model Exchange.
  *
- * The FMI 3.0 counterpart of fmi2_wrapper.c over the same model API (robofmu_model.h, the same
- * generated model.c) and the same evaluation core (rf_core.h).  Differences from FMI 2.0:
- *   - one value reference per variable (rf_vars3): time (vr 0), then one per Signal; vectors are
+ * The FMI 3.0 counterpart of fmi2_wrapper.c over the same model API (the descriptor rf_model of
+ * robofmu_model.h, the same generated model.c) and the same evaluation core (rf_core.h); like it,
+ * compiled once and linked into every FMI 3.0 binary.  Differences from FMI 2.0:
+ *   - one value reference per variable (rf_model.vars3): time (vr 0), then one per Signal; vectors are
  *     1-D arrays, matrices 2-D arrays serialized row-major (the table maps each element onto the
  *     CasADi column-major vector); every get/set checks nValues against the array sizes;
  *   - memory from malloc/free (FMI 3.0 has no memory callbacks); the logger gets the message as
@@ -113,16 +114,19 @@ static const unsigned int rf_category_bits[RF_N_CATEGORIES] = {
 #define RF_INSTANCE_MAGIC 0x52464933u /* "RFI3" */
 #define RF_FMUSTATE_MAGIC 0x52465333u /* "RFS3" */
 
+/* an FMU state: allocated with its RF_DATA_DOUBLES values right behind the struct */
 typedef struct {
     unsigned int magic;
     unsigned int pad_;
     rf_data_t d;
 } rf_fmustate_t;
 
+/* an instance: allocated with its vectors right behind the struct (rf_core_instance_bytes) */
 typedef struct {
     unsigned int magic;
     unsigned int log_mask;
     rf_data_t d;
+    rf_data_t tmp; /* a deserialized state before it is checked (scratch) */
     rf_work_t work;
     rf_scratch_t s;
     fmi3LogMessageCallback logger;
@@ -285,8 +289,8 @@ static size_t rf_size3(const rf_var3_t *v) { return (size_t)v->rows * (size_t)v-
 static void rf_to_fmi3_states(const double *vec, double *out) {
     size_t k = 0, j;
     int vr;
-    for (vr = 0; vr < RF_NVARS3; vr++) {
-        const rf_var3_t *v = &rf_vars3[vr];
+    for (vr = 0; vr < rf_model.nvars3; vr++) {
+        const rf_var3_t *v = &rf_model.vars3[vr];
         if (v->array != RF_ARRAY_X) continue;
         for (j = 0; j < rf_size3(v); j++) out[k++] = vec[rf_elem(v, j)];
     }
@@ -295,8 +299,8 @@ static void rf_to_fmi3_states(const double *vec, double *out) {
 static void rf_from_fmi3_states(const double *in, double *vec) {
     size_t k = 0, j;
     int vr;
-    for (vr = 0; vr < RF_NVARS3; vr++) {
-        const rf_var3_t *v = &rf_vars3[vr];
+    for (vr = 0; vr < rf_model.nvars3; vr++) {
+        const rf_var3_t *v = &rf_model.vars3[vr];
         if (v->array != RF_ARRAY_X) continue;
         for (j = 0; j < rf_size3(v); j++) vec[rf_elem(v, j)] = in[k++];
     }
@@ -354,21 +358,23 @@ fmi3Status fmi3SetDebugLogging(fmi3Instance instance, fmi3Boolean loggingOn, siz
 static rf_instance_t *rf_new(fmi3String instanceName, fmi3String token, fmi3Boolean loggingOn,
                              fmi3InstanceEnvironment env, fmi3LogMessageCallback logger, int type, const char *fname) {
     rf_instance_t *S;
-    size_t len;
+    size_t len, bytes;
     if (!instanceName) {
         rf_log_cb(logger, env, fname, "instanceName is NULL");
         return NULL;
     }
-    if (!token || strcmp(token, RF_GUID) != 0) {
+    if (!token || strcmp(token, rf_model.guid) != 0) {
         rf_log_cb(logger, env, fname, "instantiationToken mismatch: the importer passed %s but this binary of %s has %s",
-                  token ? token : "NULL", RF_MODEL_IDENTIFIER_STR, RF_GUID);
+                  token ? token : "NULL", rf_model.identifier, rf_model.guid);
         return NULL;
     }
-    S = (rf_instance_t *)calloc(1, sizeof(rf_instance_t));
+    bytes = sizeof(rf_instance_t) + rf_core_instance_bytes();
+    S = (rf_instance_t *)calloc(1, bytes);
     if (!S) {
-        rf_log_cb(logger, env, fname, "out of memory (%lu bytes)", (unsigned long)sizeof(rf_instance_t));
+        rf_log_cb(logger, env, fname, "out of memory (%lu bytes)", (unsigned long)bytes);
         return NULL;
     }
+    rf_core_bind(&S->d, &S->tmp, &S->s, &S->work, S + 1);
     len = strlen(instanceName);
     S->instance_name = (char *)malloc(len + 1);
     if (!S->instance_name) {
@@ -383,8 +389,8 @@ static rf_instance_t *rf_new(fmi3String instanceName, fmi3String token, fmi3Bool
     S->magic = RF_INSTANCE_MAGIC;
     rf_set_start_values(S, type);
     rf_log(S, fmi3OK, RF_LOG_EVENTS, fname, "instantiated %s (%s) for %s (token %s, %d states, %d inputs, "
-           "%d parameters, %d outputs)", RF_MODEL_IDENTIFIER_STR, instanceName, rf_type_name(type), RF_GUID, RF_NX,
-           RF_NU, RF_NP, RF_NY);
+           "%d parameters, %d outputs)", rf_model.identifier, instanceName, rf_type_name(type), rf_model.guid, rf_model.nx,
+           rf_model.nu, rf_model.np, rf_model.ny);
     return S;
 }
 
@@ -414,13 +420,13 @@ fmi3Instance fmi3InstantiateCoSimulation(fmi3String instanceName, fmi3String ins
     if (eventModeUsed) {
         rf_log_cb(logMessage, instanceEnvironment, "fmi3InstantiateCoSimulation",
                   "eventModeUsed = true, but %s has no Co-Simulation event mode (hasEventMode = false)",
-                  RF_MODEL_IDENTIFIER_STR);
+                  rf_model.identifier);
         return NULL;
     }
     if (nRequiredIntermediateVariables > 0) {
         rf_log_cb(logMessage, instanceEnvironment, "fmi3InstantiateCoSimulation",
                   "%lu requiredIntermediateVariables, but %s provides no intermediate update",
-                  (unsigned long)nRequiredIntermediateVariables, RF_MODEL_IDENTIFIER_STR);
+                  (unsigned long)nRequiredIntermediateVariables, rf_model.identifier);
         return NULL;
     }
     return (fmi3Instance)rf_new(instanceName, instantiationToken, loggingOn, instanceEnvironment, logMessage,
@@ -436,7 +442,7 @@ fmi3Instance fmi3InstantiateScheduledExecution(fmi3String instanceName, fmi3Stri
     (void)instanceName; (void)instantiationToken; (void)resourcePath; (void)visible; (void)loggingOn;
     (void)clockUpdate; (void)lockPreemption; (void)unlockPreemption;
     rf_log_cb(logMessage, instanceEnvironment, "fmi3InstantiateScheduledExecution",
-              "%s supports Model Exchange and Co-Simulation, not Scheduled Execution", RF_MODEL_IDENTIFIER_STR);
+              "%s supports Model Exchange and Co-Simulation, not Scheduled Execution", rf_model.identifier);
     return NULL;
 }
 
@@ -526,12 +532,12 @@ static int rf_check_vrs3(rf_instance_t *S, const char *fname, const char *what, 
         return 0;
     }
     for (i = 0; i < nvr; i++) {
-        if (vr[i] >= (fmi3ValueReference)RF_NVARS3) {
+        if (vr[i] >= (fmi3ValueReference)rf_model.nvars3) {
             RF_ERR(fname, "unknown value reference %u (%s[%lu]); this FMU has Float64 variables 0..%d", vr[i], what,
-                   (unsigned long)i, RF_NVARS3 - 1);
+                   (unsigned long)i, rf_model.nvars3 - 1);
             return 0;
         }
-        *total += rf_size3(&rf_vars3[vr[i]]);
+        *total += rf_size3(&rf_model.vars3[vr[i]]);
     }
     return 1;
 }
@@ -559,7 +565,7 @@ fmi3Status fmi3GetFloat64(fmi3Instance instance, const fmi3ValueReference valueR
     if (!rf_check_vrs3(S, fname, "valueReferences", valueReferences, nValueReferences, &total)) return fmi3Error;
     if (!rf_check_nvalues(S, fname, "nValues", nValues, total, values)) return fmi3Error;
     for (i = 0; i < nValueReferences; i++) {
-        const rf_var3_t *v = &rf_vars3[valueReferences[i]];
+        const rf_var3_t *v = &rf_model.vars3[valueReferences[i]];
         if ((S->d.machine_state & RF_Instantiated) && !(v->array == RF_ARRAY_P || v->array == RF_ARRAY_U
                                                         || v->array == RF_ARRAY_T)) {
             RF_ERR(fname, "Variable %s is %s and is not available in state instantiated (only parameters, inputs and "
@@ -568,7 +574,7 @@ fmi3Status fmi3GetFloat64(fmi3Instance instance, const fmi3ValueReference valueR
         }
     }
     for (i = 0; i < nValueReferences; i++) {
-        const rf_var3_t *v = &rf_vars3[valueReferences[i]];
+        const rf_var3_t *v = &rf_model.vars3[valueReferences[i]];
         for (j = 0; j < rf_size3(v); j++) {
             CALL(rf_core_get(S, fname, v->array, v->array == RF_ARRAY_T ? 0 : rf_elem(v, j), &values[k]));
             k++;
@@ -614,7 +620,7 @@ fmi3Status fmi3SetFloat64(fmi3Instance instance, const fmi3ValueReference valueR
     before_init = (S->d.machine_state & (RF_Instantiated | RF_InitializationMode)) != 0;
     k = 0;
     for (i = 0; i < nValueReferences; i++) {
-        const rf_var3_t *v = &rf_vars3[valueReferences[i]];
+        const rf_var3_t *v = &rf_model.vars3[valueReferences[i]];
         if (!rf_settable3(S, v, fname)) return fmi3Error;
         for (j = 0; j < rf_size3(v); j++, k++) {
             if (!isfinite(values[k])) {
@@ -626,7 +632,7 @@ fmi3Status fmi3SetFloat64(fmi3Instance instance, const fmi3ValueReference valueR
     }
     k = 0;
     for (i = 0; i < nValueReferences; i++) {
-        const rf_var3_t *v = &rf_vars3[valueReferences[i]];
+        const rf_var3_t *v = &rf_model.vars3[valueReferences[i]];
         double *vec = v->array == RF_ARRAY_U ? S->d.u : S->d.p;
         for (j = 0; j < rf_size3(v); j++) {
             vec[rf_elem(v, j)] = values[k++];
@@ -867,6 +873,19 @@ static int rf_state_fits(rf_instance_t *S, const char *fname, const rf_data_t *d
     return 1;
 }
 
+/* a new FMU state with room for its values (NULL after logging if out of memory) */
+static rf_fmustate_t *rf_new_state(rf_instance_t *S, const char *fname) {
+    size_t bytes = sizeof(rf_fmustate_t) + sizeof(double) * RF_DATA_DOUBLES;
+    rf_fmustate_t *st = (rf_fmustate_t *)calloc(1, bytes);
+    if (!st) {
+        RF_ERR(fname, "out of memory (%lu bytes)", (unsigned long)bytes);
+        return NULL;
+    }
+    rf_data_bind(&st->d, (double *)(void *)(st + 1));
+    st->magic = RF_FMUSTATE_MAGIC;
+    return st;
+}
+
 fmi3Status fmi3GetFMUState(fmi3Instance instance, fmi3FMUState *FMUState) {
     rf_fmustate_t *st;
     RF_BEGIN(fmi3GetFMUState);
@@ -878,13 +897,9 @@ fmi3Status fmi3GetFMUState(fmi3Instance instance, fmi3FMUState *FMUState) {
         st = rf_as_state(S, "fmi3GetFMUState", *FMUState);
         if (!st) return fmi3Error;
     } else {
-        st = (rf_fmustate_t *)calloc(1, sizeof(rf_fmustate_t));
-        if (!st) {
-            RF_ERR("fmi3GetFMUState", "out of memory (%lu bytes)", (unsigned long)sizeof(rf_fmustate_t));
-            return fmi3Error;
-        }
+        st = rf_new_state(S, "fmi3GetFMUState");
+        if (!st) return fmi3Error;
     }
-    st->magic = RF_FMUSTATE_MAGIC;
     rf_core_save_state(&st->d, &S->d);
     *FMUState = (fmi3FMUState)st;
     return fmi3OK;
@@ -941,7 +956,6 @@ fmi3Status fmi3SerializeFMUState(fmi3Instance instance, fmi3FMUState FMUState, f
 
 fmi3Status fmi3DeserializeFMUState(fmi3Instance instance, const fmi3Byte serializedState[], size_t size,
                                    fmi3FMUState *FMUState) {
-    rf_data_t d;
     rf_fmustate_t *st;
     const char *fname = "fmi3DeserializeFMUState";
     RF_BEGIN(fmi3DeserializeFMUState);
@@ -949,20 +963,16 @@ fmi3Status fmi3DeserializeFMUState(fmi3Instance instance, const fmi3Byte seriali
         RF_ERR(fname, "%s is NULL", serializedState ? "FMUState" : "serializedState");
         return fmi3Error;
     }
-    if (rf_core_deserialize(S, fname, serializedState, size, &d) != RF_OK) return fmi3Error;
-    if (!rf_state_fits(S, fname, &d)) return fmi3Error;
+    if (rf_core_deserialize(S, fname, serializedState, size, &S->tmp) != RF_OK) return fmi3Error;
+    if (!rf_state_fits(S, fname, &S->tmp)) return fmi3Error;
     if (*FMUState) {
         st = rf_as_state(S, fname, *FMUState);
         if (!st) return fmi3Error;
     } else {
-        st = (rf_fmustate_t *)calloc(1, sizeof(rf_fmustate_t));
-        if (!st) {
-            RF_ERR(fname, "out of memory (%lu bytes)", (unsigned long)sizeof(rf_fmustate_t));
-            return fmi3Error;
-        }
+        st = rf_new_state(S, fname);
+        if (!st) return fmi3Error;
     }
-    st->magic = RF_FMUSTATE_MAGIC;
-    rf_core_save_state(&st->d, &d);
+    rf_core_save_state(&st->d, &S->tmp);
     *FMUState = (fmi3FMUState)st;
     return fmi3OK;
 }
@@ -985,7 +995,7 @@ fmi3Status fmi3GetDirectionalDerivative(fmi3Instance instance, const fmi3ValueRe
     if (!rf_check_nvalues(S, fname, "nSensitivity", nSensitivity, nu_total, sensitivity)) return fmi3Error;
     if (!rf_check_nvalues(S, fname, "nSeed", nSeed, nk_total, seed)) return fmi3Error;
     for (i = 0; i < nUnknowns; i++) {
-        const rf_var3_t *v = &rf_vars3[unknowns[i]];
+        const rf_var3_t *v = &rf_model.vars3[unknowns[i]];
         if (!(v->array == RF_ARRAY_Y || v->array == RF_ARRAY_D || (init_mode && v->array == RF_ARRAY_X))) {
             RF_ERR(fname, "unknowns[%lu] = %u: Variable %s is %s, not an unknown in state %s (unknowns: outputs and "
                    "state derivatives%s)", (unsigned long)i, unknowns[i], v->name, rf_kind3(v),
@@ -995,7 +1005,7 @@ fmi3Status fmi3GetDirectionalDerivative(fmi3Instance instance, const fmi3ValueRe
     }
     k = 0;
     for (i = 0; i < nKnowns; i++) {
-        const rf_var3_t *v = &rf_vars3[knowns[i]];
+        const rf_var3_t *v = &rf_model.vars3[knowns[i]];
         if (init_mode ? !(v->array == RF_ARRAY_U || v->array == RF_ARRAY_P)
                       : !(v->array == RF_ARRAY_U || v->array == RF_ARRAY_X)) {
             RF_ERR(fname, "knowns[%lu] = %u: Variable %s is %s, not a known in state %s (knowns: %s)", (unsigned long)i,
@@ -1013,14 +1023,14 @@ fmi3Status fmi3GetDirectionalDerivative(fmi3Instance instance, const fmi3ValueRe
     rf_core_clear_seeds(S);
     k = 0;
     for (i = 0; i < nKnowns; i++) {
-        const rf_var3_t *v = &rf_vars3[knowns[i]];
+        const rf_var3_t *v = &rf_model.vars3[knowns[i]];
         double *sv = v->array == RF_ARRAY_U ? S->s.su : v->array == RF_ARRAY_P ? S->s.sp : S->s.sx;
         for (j = 0; j < rf_size3(v); j++) sv[rf_elem(v, j)] += seed[k++];
     }
     CALL(rf_core_jvp(S, fname, init_mode));
     k = 0;
     for (i = 0; i < nUnknowns; i++) {
-        const rf_var3_t *v = &rf_vars3[unknowns[i]];
+        const rf_var3_t *v = &rf_model.vars3[unknowns[i]];
         for (j = 0; j < rf_size3(v); j++) sensitivity[k++] = rf_core_sensitivity(S, v->array, rf_elem(v, j));
     }
 END:
@@ -1065,7 +1075,7 @@ static int rf_check_nx3(rf_instance_t *S, const char *fname, const void *x, size
                         size_t expect) {
     if (n != expect) {
         RF_ERR(fname, "%s = %lu, but this FMU has %lu %s", what, (unsigned long)n, (unsigned long)expect,
-               expect == (size_t)RF_NX ? "continuous states" : "event indicators");
+               expect == (size_t)rf_model.nx ? "continuous states" : "event indicators");
         return 0;
     }
     if (n > 0 && !x) {
@@ -1080,7 +1090,7 @@ fmi3Status fmi3SetContinuousStates(fmi3Instance instance, const fmi3Float64 cont
     size_t i;
     RF_BEGIN_ME(fmi3SetContinuousStates);
     if (!rf_check_nx3(S, "fmi3SetContinuousStates", continuousStates, nContinuousStates, "nContinuousStates",
-                      (size_t)RF_NX))
+                      (size_t)rf_model.nx))
         return fmi3Error;
     for (i = 0; i < nContinuousStates; i++) {
         if (!isfinite(continuousStates[i])) {
@@ -1099,7 +1109,7 @@ fmi3Status fmi3GetContinuousStateDerivatives(fmi3Instance instance, fmi3Float64 
     fmi3Status status = fmi3OK;
     RF_BEGIN_ME(fmi3GetContinuousStateDerivatives);
     if (!rf_check_nx3(S, "fmi3GetContinuousStateDerivatives", derivatives, nContinuousStates, "nContinuousStates",
-                      (size_t)RF_NX))
+                      (size_t)rf_model.nx))
         return fmi3Error;
     CALL(rf_ensure_xd(S, "fmi3GetContinuousStateDerivatives"));
     rf_to_fmi3_states(S->d.xd, derivatives);
@@ -1118,7 +1128,7 @@ fmi3Status fmi3GetContinuousStates(fmi3Instance instance, fmi3Float64 continuous
     fmi3Status status = fmi3OK;
     RF_BEGIN_ME(fmi3GetContinuousStates);
     if (!rf_check_nx3(S, "fmi3GetContinuousStates", continuousStates, nContinuousStates, "nContinuousStates",
-                      (size_t)RF_NX))
+                      (size_t)rf_model.nx))
         return fmi3Error;
     CALL(rf_ensure_x(S, "fmi3GetContinuousStates"));
     rf_to_fmi3_states(S->d.x, continuousStates);
@@ -1129,9 +1139,9 @@ END:
 fmi3Status fmi3GetNominalsOfContinuousStates(fmi3Instance instance, fmi3Float64 nominals[], size_t nContinuousStates) {
     RF_BEGIN_ME(fmi3GetNominalsOfContinuousStates);
     if (!rf_check_nx3(S, "fmi3GetNominalsOfContinuousStates", nominals, nContinuousStates, "nContinuousStates",
-                      (size_t)RF_NX))
+                      (size_t)rf_model.nx))
         return fmi3Error;
-    rf_to_fmi3_states(rf_x_nominal, nominals);
+    rf_to_fmi3_states(rf_model.x_nominal, nominals);
     return fmi3OK;
 }
 
@@ -1151,7 +1161,7 @@ fmi3Status fmi3GetNumberOfContinuousStates(fmi3Instance instance, size_t *nConti
         RF_ERR("fmi3GetNumberOfContinuousStates", "nContinuousStates is NULL");
         return fmi3Error;
     }
-    *nContinuousStates = (size_t)RF_NX;
+    *nContinuousStates = (size_t)rf_model.nx;
     return fmi3OK;
 }
 
@@ -1179,22 +1189,22 @@ fmi3Status fmi3GetOutputDerivatives(fmi3Instance instance, const fmi3ValueRefere
         return fmi3Error;
     }
     for (i = 0; i < nValueReferences; i++) {
-        const rf_var3_t *v = &rf_vars3[valueReferences[i]];
+        const rf_var3_t *v = &rf_model.vars3[valueReferences[i]];
         if (v->array != RF_ARRAY_Y) {
             RF_ERR(fname, "Variable %s (vr %u) is %s, not an output", v->name, valueReferences[i], rf_kind3(v));
             return fmi3Error;
         }
-        if (orders[i] != 1 || RF_MAX_OUTPUT_DER_ORDER < 1) {
+        if (orders[i] != 1 || rf_model.max_output_der_order < 1) {
             RF_ERR(fname, "Variable %s: derivative order %d is not available (maxOutputDerivativeOrder = %d%s)", v->name,
-                   (int)orders[i], RF_MAX_OUTPUT_DER_ORDER,
-                   RF_MAX_OUTPUT_DER_ORDER < 1 ? ": a sampled model's outputs are constant between samples" : "");
+                   (int)orders[i], rf_model.max_output_der_order,
+                   rf_model.max_output_der_order < 1 ? ": a sampled model's outputs are constant between samples" : "");
             return fmi3Error;
         }
     }
     if (nValueReferences == 0) return fmi3OK;
     CALL(rf_core_output_derivatives(S, fname));
     for (i = 0; i < nValueReferences; i++) {
-        const rf_var3_t *v = &rf_vars3[valueReferences[i]];
+        const rf_var3_t *v = &rf_model.vars3[valueReferences[i]];
         for (j = 0; j < rf_size3(v); j++) {
             values[k++] = S->s.ydot[rf_elem(v, j)];
             if (rf_core_check_output_derivative(S, fname, rf_elem(v, j)) != RF_OK) status = fmi3Warning;

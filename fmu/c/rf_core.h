@@ -2,15 +2,20 @@
  * rf_core.h - the model-evaluation core shared by fmi2_wrapper.c and fmi3_wrapper.c.
  *
  * Not a library: each wrapper includes it once, after defining
- *   - rf_instance_t, a struct with at least the members `rf_data_t d`, `rf_work_t work` and
- *     `rf_scratch_t s` (the types are declared here, before the wrapper's struct: include this
- *     file's first part with RF_CORE_TYPES, see below);
+ *   - rf_instance_t, a struct with at least the members `rf_data_t d`, `rf_data_t tmp`, `rf_work_t work`
+ *     and `rf_scratch_t s`, bound to the instance's memory with rf_core_bind (the types are declared
+ *     here: the wrapper includes this file before its struct, and again after it with RF_CORE_FUNCTIONS
+ *     defined for the functions, see below);
  *   - static void rf_core_log(const rf_instance_t *S, int status, const char *fname, const char *fmt, ...);
  *     which logs one message with status RF_WARNING/RF_DISCARD/RF_ERROR.
  * Everything here works on plain data and returns an RF_* status that has the numeric value of
  * both fmi2Status and fmi3Status (OK 0, Warning 1, Discard 2, Error 3, Fatal 4).
  *
- * The FMU state (an FMU state copy, serialization) is exactly rf_data_t.
+ * The FMU state (an FMU state copy, serialization) is exactly rf_data_t: its scalars and the
+ * vectors it points to.  The vectors' sizes are known only at run time (rf_model), so the vectors of
+ * rf_data_t, rf_scratch_t and rf_work_t are views into memory allocated with the instance or FMU state
+ * (rf_core_instance_bytes/rf_core_bind, RF_DATA_DOUBLES/rf_data_bind); rf_data_copy copies one state into
+ * another's memory.
  */
 #ifndef RF_CORE_H
 #define RF_CORE_H
@@ -31,12 +36,14 @@
 
 /* everything that defines the simulation state (what an FMU state captures) */
 typedef struct {
-    double x[RF_ALLOC(RF_NX)];
-    double u[RF_ALLOC(RF_NU)];
-    double du[RF_ALLOC(RF_NU)];  /* first time derivatives of the inputs (CS input interpolation) */
-    double p[RF_ALLOC(RF_NP)];
-    double y[RF_ALLOC(RF_NY)];   /* cache of output(t, x, u, p), valid if !y_dirty */
-    double xd[RF_ALLOC(RF_NX)];  /* cache of deriv(t, x, u, p), valid if !xd_dirty */
+    /* views into one block of RF_DATA_DOUBLES values owned by the instance or FMU state (rf_data_bind),
+     * x first: d->x is the block */
+    double *x;                   /* [nx] */
+    double *u;                   /* [nu] */
+    double *du;                  /* [nu] first time derivatives of the inputs (CS input interpolation) */
+    double *p;                   /* [np] */
+    double *y;                   /* [ny] cache of output(t, x, u, p), valid if !y_dirty */
+    double *xd;                  /* [nx] cache of deriv(t, x, u, p), valid if !xd_dirty */
     double time;                 /* current time (CS: communication point) */
     double start_time;
     double stop_time;
@@ -57,16 +64,20 @@ typedef struct {
 
 /* scratch areas, not part of the FMU state */
 typedef struct {
-    double x_next[RF_ALLOC(RF_NX)];
-    double sx[RF_ALLOC(RF_NX)]; /* seeds of the directional derivative */
-    double su[RF_ALLOC(RF_NU)];
-    double sp[RF_ALLOC(RF_NP)];
-    double rx[RF_ALLOC(RF_NX)]; /* sensitivities: dx0, dy, dxdot */
-    double ry[RF_ALLOC(RF_NY)];
-    double rxd[RF_ALLOC(RF_NX)];
-    double ydot[RF_ALLOC(RF_NY)];
-    double xn[RF_ALLOC(RF_NX)]; /* the next state computed with the outputs, valid if rf_data_t.xn_valid */
+    double *x_next; /* [nx] */
+    double *sx;     /* [nx] seeds of the directional derivative */
+    double *su;     /* [nu] */
+    double *sp;     /* [np] */
+    double *rx;     /* [nx] sensitivities: dx0, dy, dxdot */
+    double *ry;     /* [ny] */
+    double *rxd;    /* [nx] */
+    double *ydot;   /* [ny] */
+    double *xn;     /* [nx] the next state computed with the outputs, valid if rf_data_t.xn_valid */
 } rf_scratch_t;
+
+/* values behind one rf_data_t (at least 1, so that every view is a valid pointer) */
+#define RF_DATA_DOUBLES ((size_t)(2 * rf_model.nx + 2 * rf_model.nu + rf_model.np + rf_model.ny + 1))
+#define RF_SCRATCH_DOUBLES ((size_t)(5 * rf_model.nx + rf_model.nu + rf_model.np + 2 * rf_model.ny + 1))
 
 /* after a precomputed step went unused (the inputs changed before doStep, as in a Jacobi master, or the
  * state was restored), the next RF_XN_RETRY output evaluations compute the outputs alone: a master that
@@ -81,6 +92,60 @@ typedef struct {
 #define RF_PRINTF(a, b)
 #endif
 
+/* point the views of d into v (RF_DATA_DOUBLES values) */
+RF_MAYBE_UNUSED static void rf_data_bind(rf_data_t *d, double *v) {
+    d->x = v;
+    d->u = d->x + rf_model.nx;
+    d->du = d->u + rf_model.nu;
+    d->p = d->du + rf_model.nu;
+    d->y = d->p + rf_model.np;
+    d->xd = d->y + rf_model.ny;
+}
+
+/* *dst = *src, scalars and values, into dst's own memory */
+RF_MAYBE_UNUSED static void rf_data_copy(rf_data_t *dst, const rf_data_t *src) {
+    double *v = dst->x;
+    if (dst == src) return;
+    *dst = *src;
+    rf_data_bind(dst, v);
+    memcpy(v, src->x, sizeof(double) * RF_DATA_DOUBLES);
+}
+
+/* bytes an instance needs beyond its struct: two rf_data_t (the state and a scratch state for
+ * deserialization), rf_scratch_t and rf_work_t; laid out doubles, then pointers, then ints */
+RF_MAYBE_UNUSED static size_t rf_core_instance_bytes(void) {
+    return sizeof(double) * (2 * RF_DATA_DOUBLES + RF_SCRATCH_DOUBLES + (size_t)rf_model.sz_w + 1)
+           + sizeof(double *) * ((size_t)rf_model.sz_arg + (size_t)rf_model.sz_res + 2)
+           + sizeof(int) * ((size_t)rf_model.sz_iw + 1);
+}
+
+/* point d, tmp, s and work into mem (rf_core_instance_bytes, aligned for double) */
+RF_MAYBE_UNUSED static void rf_core_bind(rf_data_t *d, rf_data_t *tmp, rf_scratch_t *s, rf_work_t *work,
+                                         void *mem) {
+    double *v = (double *)mem;
+    double **ptr;
+    rf_data_bind(d, v);
+    v += RF_DATA_DOUBLES;
+    rf_data_bind(tmp, v);
+    v += RF_DATA_DOUBLES;
+    s->x_next = v;
+    s->sx = s->x_next + rf_model.nx;
+    s->su = s->sx + rf_model.nx;
+    s->sp = s->su + rf_model.nu;
+    s->rx = s->sp + rf_model.np;
+    s->ry = s->rx + rf_model.nx;
+    s->rxd = s->ry + rf_model.ny;
+    s->ydot = s->rxd + rf_model.nx;
+    s->xn = s->ydot + rf_model.ny;
+    v += RF_SCRATCH_DOUBLES;
+    work->w = v;
+    v += rf_model.sz_w + 1;
+    ptr = (double **)(void *)v;
+    work->arg = (const double **)ptr;
+    work->res = ptr + rf_model.sz_arg + 1;
+    work->iw = (int *)(void *)(work->res + rf_model.sz_res + 1);
+}
+
 #endif /* RF_CORE_H */
 
 /* ---------------------------------------------------------------------------------------------- */
@@ -94,8 +159,8 @@ typedef struct {
 /* the FMI 2.0 (per element) name of vector entry `index` of `array` */
 RF_MAYBE_UNUSED static const char *rf_var_name(int array, int index) {
     int vr;
-    for (vr = 0; vr < RF_NVARS; vr++) {
-        if (rf_vars[vr].array == array && rf_vars[vr].index == index) return rf_vars[vr].name;
+    for (vr = 0; vr < rf_model.nvars; vr++) {
+        if (rf_model.vars[vr].array == array && rf_model.vars[vr].index == index) return rf_model.vars[vr].name;
     }
     return "?";
 }
@@ -109,9 +174,12 @@ RF_MAYBE_UNUSED static int rf_first_nonfinite(const double *v, int n) {
 }
 
 RF_MAYBE_UNUSED static void rf_core_start_values(rf_data_t *d, int fmu_type) {
+    double *v = d->x;
     memset(d, 0, sizeof *d);
-    if (RF_NU > 0) memcpy(d->u, rf_u_start, sizeof(double) * (size_t)RF_NU);
-    if (RF_NP > 0) memcpy(d->p, rf_p_start, sizeof(double) * (size_t)RF_NP);
+    rf_data_bind(d, v);
+    memset(v, 0, sizeof(double) * RF_DATA_DOUBLES);
+    if (rf_model.nu > 0) memcpy(d->u, rf_model.u_start, sizeof(double) * (size_t)rf_model.nu);
+    if (rf_model.np > 0) memcpy(d->p, rf_model.p_start, sizeof(double) * (size_t)rf_model.np);
     d->fmu_type = fmu_type;
     d->x_dirty = 1;
     d->y_dirty = 1;
@@ -134,12 +202,12 @@ RF_MAYBE_UNUSED static void rf_core_touch(rf_data_t *d) {
 
 /* does a change of vector entry (array, index) change the outputs? */
 RF_MAYBE_UNUSED static int rf_core_feeds_y(int array, int index) {
-    return array != RF_ARRAY_U || rf_u_feeds_y[index];
+    return array != RF_ARRAY_U || rf_model.u_feeds_y[index];
 }
 
 /* an FMU state copy never claims the precomputed step: that lives in the instance's scratch area */
 RF_MAYBE_UNUSED static void rf_core_save_state(rf_data_t *dst, const rf_data_t *src) {
-    *dst = *src;
+    rf_data_copy(dst, src);
     dst->xn_valid = 0;
 }
 
@@ -147,7 +215,7 @@ RF_MAYBE_UNUSED static void rf_core_save_state(rf_data_t *dst, const rf_data_t *
  * the outputs at the end of its predictor step, then restores) */
 RF_MAYBE_UNUSED static void rf_core_restore_state(rf_data_t *d, const rf_data_t *src) {
     int wasted = d->xn_valid;
-    *d = *src;
+    rf_data_copy(d, src);
     d->xn_valid = 0;
     if (wasted) d->xn_skip = RF_XN_RETRY;
 }
@@ -156,11 +224,11 @@ RF_MAYBE_UNUSED static void rf_core_restore_state(rf_data_t *d, const rf_data_t 
 RF_MAYBE_UNUSED static int rf_ensure_x(rf_instance_t *S, const char *fname) {
     int bad;
     if (!S->d.x_dirty) return RF_OK;
-    if (rf_init(&S->work, S->d.p, S->d.u, S->d.x) != 0) {
+    if (rf_model.init(&S->work, S->d.p, S->d.u, S->d.x) != 0) {
         RF_CORE_ERROR(fname, "the model's init function failed");
         return RF_ERROR;
     }
-    bad = rf_first_nonfinite(S->d.x, RF_NX);
+    bad = rf_first_nonfinite(S->d.x, rf_model.nx);
     if (bad >= 0) {
         RF_CORE_ERROR(fname, "init(p, u) gives a non-finite initial state %s = %g; check the parameters",
                       rf_var_name(RF_ARRAY_X, bad), S->d.x[bad]);
@@ -180,7 +248,7 @@ RF_MAYBE_UNUSED static int rf_ensure_y(rf_instance_t *S, const char *fname) {
      * step size it used before: compute that step now, with the outputs, sharing what they have in common,
      * and let rf_core_do_step take it.  Same values bit for bit as output + step. */
     with_step = 0;
-    if (RF_HAS_OUTPUT_STEP && S->d.fmu_type == RF_TYPE_CS && S->d.last_h > 0.0 && !S->d.du_nonzero) {
+    if (rf_model.has_output_step && S->d.fmu_type == RF_TYPE_CS && S->d.last_h > 0.0 && !S->d.du_nonzero) {
         if (S->d.xn_skip > 0) {
             S->d.xn_skip--;
         } else {
@@ -188,17 +256,17 @@ RF_MAYBE_UNUSED static int rf_ensure_y(rf_instance_t *S, const char *fname) {
         }
     }
     if (with_step) {
-        if (rf_output_step(&S->work, S->d.time, S->d.last_h, S->d.x, S->d.u, S->d.p, S->d.y, S->s.xn) != 0) {
+        if (rf_model.output_step(&S->work, S->d.time, S->d.last_h, S->d.x, S->d.u, S->d.p, S->d.y, S->s.xn) != 0) {
             RF_CORE_ERROR(fname, "the model's output function failed");
             return RF_ERROR;
         }
         S->d.xn_valid = 1;
-    } else if (rf_output(&S->work, S->d.time, S->d.x, S->d.u, S->d.p, S->d.y) != 0) {
+    } else if (rf_model.output(&S->work, S->d.time, S->d.x, S->d.u, S->d.p, S->d.y) != 0) {
         RF_CORE_ERROR(fname, "the model's output function failed");
         return RF_ERROR;
     }
     S->d.y_dirty = 0;
-    bad = rf_first_nonfinite(S->d.y, RF_NY);
+    bad = rf_first_nonfinite(S->d.y, rf_model.ny);
     if (bad >= 0) {
         rf_core_log(S, RF_WARNING, fname, "output %s = %g is not finite", rf_var_name(RF_ARRAY_Y, bad), S->d.y[bad]);
         return RF_WARNING;
@@ -211,12 +279,12 @@ RF_MAYBE_UNUSED static int rf_ensure_xd(rf_instance_t *S, const char *fname) {
     status = rf_ensure_x(S, fname);
     if (status > RF_WARNING) return status;
     if (!S->d.xd_dirty) return RF_OK;
-    if (rf_deriv(&S->work, S->d.time, S->d.x, S->d.u, S->d.p, S->d.xd) != 0) {
+    if (rf_model.deriv(&S->work, S->d.time, S->d.x, S->d.u, S->d.p, S->d.xd) != 0) {
         RF_CORE_ERROR(fname, "the model's deriv function failed");
         return RF_ERROR;
     }
     S->d.xd_dirty = 0;
-    bad = rf_first_nonfinite(S->d.xd, RF_NX);
+    bad = rf_first_nonfinite(S->d.xd, rf_model.nx);
     if (bad >= 0) {
         rf_core_log(S, RF_WARNING, fname, "state derivative der(%s) = %g is not finite at t = %.17g",
                     rf_var_name(RF_ARRAY_X, bad), S->d.xd[bad], S->d.time);
@@ -275,22 +343,22 @@ RF_MAYBE_UNUSED static int rf_core_do_step(rf_instance_t *S, const char *fname, 
             return RF_ERROR;
         }
     }
-    if (S->d.xn_valid && h == S->d.last_h && (t == S->d.time || !RF_STEP_USES_TIME) && !S->d.du_nonzero) {
+    if (S->d.xn_valid && h == S->d.last_h && (t == S->d.time || !rf_model.step_uses_time) && !S->d.du_nonzero) {
         /* computed with the outputs at this (h, x, u, p) and at the FMU time, which is the master's t within
          * the tolerance above; a step that depends on t is reused only if the two are equal */
-        if (RF_NX > 0) memcpy(S->s.x_next, S->s.xn, sizeof(double) * (size_t)RF_NX);
+        if (rf_model.nx > 0) memcpy(S->s.x_next, S->s.xn, sizeof(double) * (size_t)rf_model.nx);
         S->d.xn_valid = 0;
         rc = 0;
     } else if (S->d.du_nonzero) {
-        rc = rf_step_du(&S->work, t, h, S->d.x, S->d.u, S->d.du, S->d.p, S->s.x_next);
+        rc = rf_model.step_du(&S->work, t, h, S->d.x, S->d.u, S->d.du, S->d.p, S->s.x_next);
     } else {
-        rc = rf_step(&S->work, t, h, S->d.x, S->d.u, S->d.p, S->s.x_next);
+        rc = rf_model.step(&S->work, t, h, S->d.x, S->d.u, S->d.p, S->s.x_next);
     }
     if (rc != 0) {
         RF_CORE_ERROR(fname, "the model's step function failed at t = %.17g", t);
         return RF_FATAL; /* the caller moves the instance into its error state and returns Error */
     }
-    bad = rf_first_nonfinite(S->s.x_next, RF_NX);
+    bad = rf_first_nonfinite(S->s.x_next, rf_model.nx);
     if (bad >= 0) {
         S->d.terminated = 1;
         S->d.last_successful_time = S->d.time;
@@ -300,7 +368,7 @@ RF_MAYBE_UNUSED static int rf_core_do_step(rf_instance_t *S, const char *fname, 
                     t, h, rf_var_name(RF_ARRAY_X, bad), S->s.x_next[bad], S->d.time);
         return RF_DISCARD;
     }
-    if (RF_NX > 0) memcpy(S->d.x, S->s.x_next, sizeof(double) * (size_t)RF_NX);
+    if (rf_model.nx > 0) memcpy(S->d.x, S->s.x_next, sizeof(double) * (size_t)rf_model.nx);
     S->d.time = t + h;
     S->d.last_successful_time = S->d.time;
     S->d.last_h = h;
@@ -311,7 +379,7 @@ RF_MAYBE_UNUSED static int rf_core_do_step(rf_instance_t *S, const char *fname, 
 RF_MAYBE_UNUSED static void rf_core_update_du_flag(rf_data_t *d) {
     int i;
     d->du_nonzero = 0;
-    for (i = 0; i < RF_NU; i++) {
+    for (i = 0; i < rf_model.nu; i++) {
         if (d->du[i] != 0.0) d->du_nonzero = 1;
     }
 }
@@ -319,7 +387,7 @@ RF_MAYBE_UNUSED static void rf_core_update_du_flag(rf_data_t *d) {
 /* S->s.ydot = d/dt output at the current point (inputs ramp with du); the callers check the values they
  * return (an output that is not asked for, such as a norm at 0, may have no derivative) */
 RF_MAYBE_UNUSED static int rf_core_output_derivatives(rf_instance_t *S, const char *fname) {
-    if (rf_output_der(&S->work, S->d.time, S->d.x, S->d.u, S->d.du, S->d.p, S->s.ydot) != 0) {
+    if (rf_model.output_der(&S->work, S->d.time, S->d.x, S->d.u, S->d.du, S->d.p, S->s.ydot) != 0) {
         RF_CORE_ERROR(fname, "the model's output derivative function failed");
         return RF_ERROR;
     }
@@ -337,9 +405,9 @@ RF_MAYBE_UNUSED static int rf_core_check_output_derivative(rf_instance_t *S, con
 }
 
 RF_MAYBE_UNUSED static void rf_core_clear_seeds(rf_instance_t *S) {
-    memset(S->s.sx, 0, sizeof S->s.sx);
-    memset(S->s.su, 0, sizeof S->s.su);
-    memset(S->s.sp, 0, sizeof S->s.sp);
+    memset(S->s.sx, 0, sizeof(double) * (size_t)rf_model.nx);
+    memset(S->s.su, 0, sizeof(double) * (size_t)rf_model.nu);
+    memset(S->s.sp, 0, sizeof(double) * (size_t)rf_model.np);
 }
 
 /* directional derivatives for the seeds in S->s.sx/su/sp: init_mode -> through x0 = init(p, u)
@@ -347,11 +415,11 @@ RF_MAYBE_UNUSED static void rf_core_clear_seeds(rf_instance_t *S) {
 RF_MAYBE_UNUSED static int rf_core_jvp(rf_instance_t *S, const char *fname, int init_mode) {
     int rc;
     if (init_mode) {
-        rc = rf_jvp_init(&S->work, S->d.time, S->d.p, S->d.u, S->s.sp, S->s.su, S->s.rx, S->s.ry, S->s.rxd);
+        rc = rf_model.jvp_init(&S->work, S->d.time, S->d.p, S->d.u, S->s.sp, S->s.su, S->s.rx, S->s.ry, S->s.rxd);
     } else {
         int status = rf_ensure_x(S, fname);
         if (status > RF_WARNING) return status;
-        rc = rf_jvp(&S->work, S->d.time, S->d.x, S->d.u, S->d.p, S->s.sx, S->s.su, S->s.ry, S->s.rxd);
+        rc = rf_model.jvp(&S->work, S->d.time, S->d.x, S->d.u, S->d.p, S->s.sx, S->s.su, S->s.ry, S->s.rxd);
     }
     if (rc != 0) {
         RF_CORE_ERROR(fname, "the model's directional derivative function failed");
@@ -397,38 +465,47 @@ RF_MAYBE_UNUSED static unsigned long long rf_get_u64(const unsigned char *b, siz
  *  12  uint32   header size (80)
  *  16  char[40] GUID of the FMU, NUL padded
  *  56  uint32   NX, NU, NP, NY
- *  72  uint64   payload size (sizeof rf_data_t)
- *  80  payload  raw rf_data_t (host byte order and padding)                                     */
+ *  72  uint64   payload size (sizeof rf_data_t + 8 RF_DATA_DOUBLES)
+ *  80  payload  raw rf_data_t (host byte order and padding; its pointers written as NULL), then its
+ *               RF_DATA_DOUBLES values (x, u, du, p, y, xd)                                   */
 #define RF_SER_MAGIC "RFMUSTAT"
-#define RF_SER_VERSION 3u
+#define RF_SER_VERSION 4u
 #define RF_SER_HEADER 80u
 #define RF_SER_GUIDLEN 40u
-#define RF_SER_SIZE ((size_t)RF_SER_HEADER + sizeof(rf_data_t))
+#define RF_SER_PAYLOAD (sizeof(rf_data_t) + sizeof(double) * RF_DATA_DOUBLES)
+#define RF_SER_SIZE ((size_t)RF_SER_HEADER + RF_SER_PAYLOAD)
 
 RF_MAYBE_UNUSED static void rf_core_serialize(const rf_data_t *d, unsigned char *out) {
     char guid[RF_SER_GUIDLEN];
+    rf_data_t raw;
     memset(out, 0, RF_SER_SIZE);
     memcpy(out, RF_SER_MAGIC, 8);
     rf_put_u32(out, 8, RF_SER_VERSION);
     rf_put_u32(out, 12, RF_SER_HEADER);
     memset(guid, 0, sizeof guid);
-    strncpy(guid, RF_GUID, sizeof guid - 1);
+    strncpy(guid, rf_model.guid, sizeof guid - 1);
     memcpy(out + 16, guid, sizeof guid);
-    rf_put_u32(out, 56, (unsigned int)RF_NX);
-    rf_put_u32(out, 60, (unsigned int)RF_NU);
-    rf_put_u32(out, 64, (unsigned int)RF_NP);
-    rf_put_u32(out, 68, (unsigned int)RF_NY);
-    rf_put_u64(out, 72, (unsigned long long)sizeof(rf_data_t));
-    memcpy(out + RF_SER_HEADER, d, sizeof(rf_data_t));
+    rf_put_u32(out, 56, (unsigned int)rf_model.nx);
+    rf_put_u32(out, 60, (unsigned int)rf_model.nu);
+    rf_put_u32(out, 64, (unsigned int)rf_model.np);
+    rf_put_u32(out, 68, (unsigned int)rf_model.ny);
+    rf_put_u64(out, 72, (unsigned long long)RF_SER_PAYLOAD);
+    /* the views are addresses in this process: written as NULL, so that equal states give equal bytes */
+    memcpy(&raw, d, sizeof raw);
+    raw.x = raw.u = raw.du = raw.p = raw.y = raw.xd = NULL;
+    memcpy(out + RF_SER_HEADER, &raw, sizeof(rf_data_t));
+    memcpy(out + RF_SER_HEADER + sizeof(rf_data_t), d->x, sizeof(double) * RF_DATA_DOUBLES);
 }
 
-/* checks every header field; on success *d is the payload (machine state not yet checked) */
+/* checks every header field; on success *d (bound to its own memory) holds the payload (machine state not yet
+ * checked) */
 RF_MAYBE_UNUSED static int rf_core_deserialize(rf_instance_t *S, const char *fname, const unsigned char *in, size_t size,
                                rf_data_t *d) {
     char guid[RF_SER_GUIDLEN + 1];
     unsigned int n;
     int i;
-    static const int expect[4] = {RF_NX, RF_NU, RF_NP, RF_NY};
+    double *v;
+    const int expect[4] = {rf_model.nx, rf_model.nu, rf_model.np, rf_model.ny};
     static const char *const what[4] = {"states", "inputs", "parameters", "outputs"};
     if (size < RF_SER_HEADER) {
         RF_CORE_ERROR(fname, "serialized state has %lu bytes, less than the %u-byte header", (unsigned long)size,
@@ -446,8 +523,8 @@ RF_MAYBE_UNUSED static int rf_core_deserialize(rf_instance_t *S, const char *fna
     }
     memcpy(guid, in + 16, RF_SER_GUIDLEN);
     guid[RF_SER_GUIDLEN] = '\0';
-    if (strcmp(guid, RF_GUID) != 0) {
-        RF_CORE_ERROR(fname, "state was serialized by an FMU with GUID %s; this FMU has GUID %s", guid, RF_GUID);
+    if (strcmp(guid, rf_model.guid) != 0) {
+        RF_CORE_ERROR(fname, "state was serialized by an FMU with GUID %s; this FMU has GUID %s", guid, rf_model.guid);
         return RF_ERROR;
     }
     for (i = 0; i < 4; i++) {
@@ -457,13 +534,16 @@ RF_MAYBE_UNUSED static int rf_core_deserialize(rf_instance_t *S, const char *fna
             return RF_ERROR;
         }
     }
-    if (rf_get_u64(in, 72) != (unsigned long long)sizeof(rf_data_t) || size != RF_SER_SIZE) {
+    if (rf_get_u64(in, 72) != (unsigned long long)RF_SER_PAYLOAD || size != RF_SER_SIZE) {
         RF_CORE_ERROR(fname, "serialized state has %lu bytes (payload %llu), expected %lu (payload %lu)",
                       (unsigned long)size, rf_get_u64(in, 72), (unsigned long)RF_SER_SIZE,
-                      (unsigned long)sizeof(rf_data_t));
+                      (unsigned long)RF_SER_PAYLOAD);
         return RF_ERROR;
     }
+    v = d->x;
     memcpy(d, in + RF_SER_HEADER, sizeof *d);
+    rf_data_bind(d, v);
+    memcpy(v, in + RF_SER_HEADER + sizeof(rf_data_t), sizeof(double) * RF_DATA_DOUBLES);
     return RF_OK;
 }
 
