@@ -17,6 +17,7 @@ import os
 
 _HERE = os.path.dirname(os.path.abspath(__file__))
 _SOURCE_HASH: str | None = None
+CFLAGS = ["-O3"]  # on top of fmu/build.py's flags: cached FMUs are built for speed
 
 
 def default_cache_dir() -> str:
@@ -123,7 +124,7 @@ def build_builtin(kind: str, build: dict, path: str, fmi: int = 2) -> str:
     kw = {"fmi_version": fmi} if fmi != 2 else {}
     # DefaultExperiment: the build's suggested step (the Jacobi stability limit of both controllers' loops, the
     # same in every FMU of one build table), start/stop/tolerance
-    build_fmu(blk, path, extra_cflags=["-O3"], jobs=1, **default_experiment(build), **kw)
+    build_fmu(blk, path, extra_cflags=CFLAGS, jobs=1, **default_experiment(build), **kw)
     return path
 
 
@@ -133,8 +134,19 @@ def build_model_file(model_path: str, name: str | None, path: str, fmi: int = 2)
 
     model = load_model(model_path, name)
     kw = {"fmi_version": fmi} if fmi != 2 else {}
-    build_fmu(model.compile(), path, extra_cflags=["-O3"], jobs=1, **kw)
+    build_fmu(model.compile(), path, extra_cflags=CFLAGS, jobs=1, **kw)
     return path
+
+
+def prebuild_wrapper(fmi: int = 2) -> None:
+    """Compile the FMI wrapper object the builds here link (fmu/build.py wrapper_object), if it is not
+    compiled yet: a job for a core that would otherwise wait; a failure is reported by the build."""
+    from robofmu.fmu.build import wrapper_object
+
+    try:
+        wrapper_object(fmi, CFLAGS)
+    except Exception:  # noqa: BLE001 - the build that needs it raises it with its context
+        pass
 
 
 def fmu_for(build: dict, kind: str, cache_dir: str | None = None, log=None, fmi: int = 2) -> str:

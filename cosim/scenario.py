@@ -401,10 +401,14 @@ def default_output_interval(h: float) -> float:
 # FMUs
 
 
-def resolve_fmus(sc: Scenario, cache_dir: str | None = None, log=None, jobs: int = 2) -> dict[str, str]:
+def resolve_fmus(sc: Scenario, cache_dir: str | None = None, log=None, jobs: int = 2,
+                 step_checks: bool = False) -> dict[str, str]:
     """{instance: FMU path}: prebuilt files as given, built-in models and model files built (cached).
 
-    Distinct FMUs that are not cached yet are built in parallel worker processes (`jobs` at a time).
+    Distinct FMUs that are not cached yet are built in parallel worker processes (`jobs` at a time),
+    after the stability analyses their DefaultExperiment needs (robots/stability.py, cached on disk) and
+    beside those that step_check will need (step_checks): one pool keeps both cores busy from the
+    first analysis to the last build.
     """
     from . import fmucache
 
@@ -431,41 +435,67 @@ def resolve_fmus(sc: Scenario, cache_dir: str | None = None, log=None, jobs: int
         users.setdefault(path, inst.name)
         if not ok:
             todo[path] = (what, stem, job)
-    if not todo:
+    items = list(todo.items())
+    builtin_builds = []
+    for _, (what, stem, job) in items:
+        if job[0] == "builtin" and job[2] not in builtin_builds:
+            builtin_builds.append(job[2])
+    before, after = [], []
+    if builtin_builds or step_checks:
+        try:
+            from ..robots.stability import pending_analyses
+
+            before, after = pending_analyses(sc, builtin_builds, step_checks)
+        except ImportError:  # pragma: no cover
+            pass
+    if not todo and not after:
         return out
     for path in todo:
         if log:
             log(f"building {todo[path][1]} FMU -> {path}")
-    items = list(todo.items())
-    builtin_builds = []
-    for _, (what, stem, job) in items:  # the step analysis once per build table, before the workers fork
-        if job[0] == "builtin" and job[2] not in builtin_builds:
-            builtin_builds.append(job[2])
-    for b in builtin_builds:
+    if jobs > 1 and len(items) + len(before) + len(after) > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        from ..robots.stability import run_analysis
+
+        ctx = mp.get_context("fork") if sys.platform.startswith("linux") else mp.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as ex:
+            # the analyses the DefaultExperiment needs first, then the builds, then (the pool runs its queue in
+            # order, so they fill the cores the last builds leave) those of step_check; a failed build cancels
+            # what has not started
+            analyses = [ex.submit(run_analysis, j) for j in before]
+            # the wrapper object every build links, on the core the shorter analysis leaves (or beside the
+            # first build), so that no build waits for it
+            wrapper = ex.submit(fmucache.prebuild_wrapper, sc.fmi) if todo else None
+            for fut in analyses:
+                fut.result()
+            futs = [(path, what, stem, ex.submit(_build_job, job, path)) for path, (what, stem, job) in items]
+            analyses = [ex.submit(run_analysis, j) for j in after]
+            try:
+                for path, what, stem, fut in futs:
+                    err = fut.result()
+                    if err:
+                        raise _build_error(sc, users[path], err)
+                    fmucache.store(what, stem, path, cache_dir)
+                for fut in analyses + ([wrapper] if wrapper else []):
+                    fut.result()
+            except BaseException:
+                ex.shutdown(wait=True, cancel_futures=True)
+                raise
+        return out
+    for b in builtin_builds:  # one process: the step analysis of each build table first (it forks per loop)
         try:
             from ..robots.stability import default_experiment
 
             default_experiment(b)
         except RobofmuError:
             pass  # reported by the build itself
-    if jobs > 1 and len(items) > 1:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-
-        ctx = mp.get_context("fork") if sys.platform.startswith("linux") else mp.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=min(jobs, len(items)), mp_context=ctx) as ex:
-            futs = [(path, what, stem, ex.submit(_build_job, job, path)) for path, (what, stem, job) in items]
-            for path, what, stem, fut in futs:
-                err = fut.result()
-                if err:
-                    raise _build_error(sc, users[path], err)
-                fmucache.store(what, stem, path, cache_dir)
-    else:
-        for path, (what, stem, job) in items:
-            err = _build_job(job, path)
-            if err:
-                raise _build_error(sc, users[path], err)
-            fmucache.store(what, stem, path, cache_dir)
+    for path, (what, stem, job) in items:
+        err = _build_job(job, path)
+        if err:
+            raise _build_error(sc, users[path], err)
+        fmucache.store(what, stem, path, cache_dir)
     return out
 
 
@@ -636,12 +666,13 @@ def simulate(sc: Scenario, fmus: dict, progress: bool = True, quiet: bool = Fals
 
 
 def prepare(path_or_scenario, cache_dir: str | None = None, log=None, overrides: dict | None = None,
-            jobs: int = 2) -> tuple[Scenario, dict, dict]:
+            jobs: int = 2, step_checks: bool = False) -> tuple[Scenario, dict, dict]:
     """Parse (unless given a Scenario), apply overrides, build/cached FMUs, check the graph against
-    them: (scenario, fmus, model descriptions).  Nothing is simulated."""
+    them: (scenario, fmus, model descriptions).  Nothing is simulated.  step_checks: also compute (into
+    the disk cache, beside the builds) the stability analyses that step_check reads."""
     sc = path_or_scenario if isinstance(path_or_scenario, Scenario) else parse_scenario(path_or_scenario)
     apply_overrides(sc, overrides)
-    fmus = resolve_fmus(sc, cache_dir, log, jobs=jobs)
+    fmus = resolve_fmus(sc, cache_dir, log, jobs=jobs, step_checks=step_checks)
     mds = read_descriptions(sc, fmus)
     check_against_fmus(sc, mds)
     return sc, fmus, mds
@@ -689,7 +720,7 @@ def run(path_or_scenario, out_dir: str | None = None, fmu_cache_dir: str | None 
     if out_dir is not None:
         R.check_out_dir(out_dir)
     log = None if quiet else (lambda s: print(s, file=sys.stderr))
-    sc, fmus, mds = prepare(sc, fmu_cache_dir, log)
+    sc, fmus, mds = prepare(sc, fmu_cache_dir, log, step_checks=True)
     step_warnings = step_check(sc, mds)
     if not quiet:
         for w in step_warnings:

@@ -144,25 +144,31 @@ def operating_state(smap: StepMap, P, t0: float = 0.0) -> np.ndarray:
 
 
 def _components(pattern: ca.Sparsity) -> list[np.ndarray]:
-    """Index sets of the independent diagonal blocks of a square sparsity (union-find on its entries)."""
+    """Index sets of the independent diagonal blocks of a square sparsity, ordered by their smallest index.
+
+    Connected components of the graph whose edges are the entries, by label propagation: every node
+    takes the smallest label among its neighbours, then pointer jumping, until nothing changes (numpy:
+    a Jacobian of 520 states has about 140 000 entries, which a Python union-find took 0.25 s over)."""
     n = pattern.size1()
-    parent = list(range(n))
-
-    def find(a):
-        while parent[a] != a:
-            parent[a] = parent[parent[a]]
-            a = parent[a]
-        return a
-
-    rows, cols = pattern.get_triplet()
-    for r, c in zip(rows, cols):
-        ra, rb = find(int(r)), find(int(c))
-        if ra != rb:
-            parent[ra] = rb
-    groups: dict[int, list[int]] = {}
-    for i in range(n):
-        groups.setdefault(find(i), []).append(i)
-    return [np.array(g) for g in groups.values()]
+    rows, cols = (np.asarray(v, dtype=np.int64) for v in pattern.get_triplet())
+    label = np.arange(n)
+    while True:
+        m = np.minimum(label[rows], label[cols])
+        new = label.copy()
+        np.minimum.at(new, rows, m)
+        np.minimum.at(new, cols, m)
+        while True:  # pointer jumping: a label points at a node whose label may be smaller still
+            jumped = new[new]
+            if np.array_equal(jumped, new):
+                break
+            new = jumped
+        if np.array_equal(new, label):
+            break
+        label = new
+    roots, inverse = np.unique(label, return_inverse=True)
+    order = np.argsort(inverse, kind="stable")
+    bounds = np.cumsum(np.bincount(inverse, minlength=roots.size))[:-1]
+    return list(np.split(order, bounds))
 
 
 class one_blas_thread:
@@ -385,6 +391,16 @@ def on_track_params(comp: Composite, P, t0: float = 0.0) -> np.ndarray | None:
     return P if changed else None
 
 
+def operating_points(comp: Composite, P, t0: float = 0.0) -> list[tuple[str, np.ndarray]]:
+    """[(name, P)]: the start state, and the desired trajectory when the graph has a tracking loop."""
+    P = np.asarray(P, dtype=float)
+    points = [("start", P)]
+    pt = on_track_params(comp, P, t0)
+    if pt is not None:
+        points.append(("on the desired trajectory", pt))
+    return points
+
+
 @dataclass
 class StepReport:
     """What a build or a scenario check found; `limits[ordering]` in s."""
@@ -408,11 +424,7 @@ class StepReport:
 def analyse(comp: Composite, P, orderings=ORDERINGS, t0: float = 0.0, tol: float = 0.02) -> StepReport:
     """Stability limits of `comp` for each ordering, at its start state and on the desired trajectory."""
     tic = time.perf_counter()
-    P = np.asarray(P, dtype=float)
-    points = [("start", P)]
-    pt = on_track_params(comp, P, t0)
-    if pt is not None:
-        points.append(("on the desired trajectory", pt))
+    points = operating_points(comp, P, t0)
     eig = {name: continuous_eigenvalues(comp, p, t0) for name, p in points}
     ev = eig["start"]
     lam = complex(ev[np.argmax(np.abs(ev))]) if ev.size else 0j
@@ -426,6 +438,23 @@ def analyse(comp: Composite, P, orderings=ORDERINGS, t0: float = 0.0, tol: float
                                for name, p in points)
     return StepReport(limits, lam, RK4_REAL_AXIS_LIMIT / max(abs(lam), 1e-12), points=[name for name, _ in points],
                       seconds=time.perf_counter() - tic, growth=growth)
+
+
+def stable_at(comp: Composite, P, ordering: str, h: float, t0: float = 0.0) -> dict:
+    """Is the communication step h linearly stable for `ordering` at the operating points of `analyse`?
+    One spectral radius per point instead of bracketing the limit: what a scenario's step check needs
+    when the step is stable (analyse then gives the limit for the warning when it is not)."""
+    tic = time.perf_counter()
+    points = operating_points(comp, P, t0)
+    smap = step_map(comp, ordering)
+    ok = True
+    for _, p in points:
+        ev = continuous_eigenvalues(comp, p, t0)
+        growth = float(np.max(ev.real)) if ev.size else 0.0
+        ok = ok and SpectralRadius(smap, p, t0, growth).stable(h)
+        if not ok:
+            break
+    return {"stable": bool(ok), "ordering": ordering, "step_s": float(h), "seconds": time.perf_counter() - tic}
 
 
 def nice_floor(h: float) -> float:
@@ -465,17 +494,26 @@ def _cache_path(what: dict) -> str:
     return os.path.join(_cache_dir(), key + ".json")
 
 
+def _read_cached(what: dict):
+    """The cached result for `what`, or None."""
+    import json
+
+    try:
+        with open(_cache_path(what), encoding="utf-8") as fh:
+            return json.load(fh)
+    except (OSError, ValueError):
+        return None
+
+
 def _cached(what: dict, compute):
     """compute() once per `what` (with robofmu's sources) and machine: JSON files beside the FMU cache."""
     import json
     import os
 
     path = _cache_path(what)
-    try:
-        with open(path, encoding="utf-8") as fh:
-            return json.load(fh)
-    except (OSError, ValueError):
-        pass
+    data = _read_cached(what)
+    if data is not None:
+        return data
     data = compute()
     os.makedirs(os.path.dirname(path), exist_ok=True)
     tmp = f"{path}.{os.getpid()}.part"
@@ -681,12 +719,128 @@ def _standard_loop(sc, group: list, conns: list, blocks: dict) -> dict | None:
     return roles
 
 
+def _scenario_analyses(sc, blocks: dict, starts: dict) -> list[tuple]:
+    """[(group, members, cache key, compute, quick key, quick)] of a scenario's loops: what check_step
+    analyses, each cached by its key (a standard paper loop's limits under the build's own key, so that
+    builds and scenarios share it): quick() says whether the scenario's step is stable (stable_at),
+    compute() brackets the limit (analyse), needed only when it is not."""
+    out = []
+    for group in _loop_groups(sc, blocks):
+        members = {n: blocks[n] for n in group}
+        conns = [(a, b) for a, b in sc.connections if a.split(".", 1)[0] in members and b.split(".", 1)[0] in members]
+        roles = _standard_loop(sc, group, conns, blocks)
+        if roles is not None:
+            from .config import config_from_dict
+            from .reference import paper_loop
+
+            rev = {n: r for r, n in roles.items()}
+            build, kind = sc.instances[roles["plant"]].build, sc.instances[roles["controller"]].model
+            lstarts = {rev[n]: starts[n] for n in group}
+            cfg = config_from_dict(build, where="build")
+            what = _loop_what(cfg, build, kind, sc.ordering, sc.start_time, lstarts)
+
+            def compute(cfg=cfg, kind=kind, lstarts=lstarts):
+                cl = paper_loop(cfg, kind, lstarts)
+                return analyse(cl.comp, cl.P, (sc.ordering,), t0=sc.start_time).as_json()
+
+            def quick(cfg=cfg, kind=kind, lstarts=lstarts):
+                cl = paper_loop(cfg, kind, lstarts)
+                return stable_at(cl.comp, cl.P, sc.ordering, sc.step, t0=sc.start_time)
+        else:
+            what = {"scenario_loop": {n: {"model": sc.instances[n].model, "build": sc.instances[n].build,
+                                          "start": starts[n]} for n in group},
+                    "urdf": sorted({d for n in group for d in [urdf_digest(sc.instances[n].build)] if d}),
+                    "connections": conns, "ordering": sc.ordering, "t0": sc.start_time, "safety": SAFETY}
+
+            def loop(members=members, conns=conns, group=group):
+                inputs, pover = {}, {}
+                for n in group:
+                    b = members[n]
+                    psl, usl = b.pslices(), b.uslices()
+                    pover[n] = {k: v for k, v in starts[n].items() if k in psl}
+                    inputs[n] = {k: v for k, v in starts[n].items() if k in usl}
+                comp = compose(members, conns, inputs=inputs, where=str(sc.path))
+                return comp, comp.params_with(pover)
+
+            def compute(loop=loop):
+                comp, P = loop()
+                return analyse(comp, P, (sc.ordering,), t0=sc.start_time).as_json()
+
+            def quick(loop=loop):
+                comp, P = loop()
+                return stable_at(comp, P, sc.ordering, sc.step, t0=sc.start_time)
+
+        out.append((group, members, what, compute, {**what, "stable_at_step": sc.step}, quick))
+    return out
+
+
+_CHECK_ERRORS = (ModelError, RuntimeError, ArithmeticError, ValueError, np.linalg.LinAlgError)
+
+
+def pending_analyses(sc, builds: list, step_checks: bool = True) -> tuple[list, list]:
+    """The stability analyses that building `builds` (build tables) and running scenario `sc` need and the
+    disk cache does not hold yet, as jobs (run_analysis(job) in a worker process fills the cache):
+    (the Jacobi loops of each build table without an `[experiment] step`, which its FMUs' DefaultExperiment
+    needs before they are built; whether the scenario's step is stable for its own loops, which check_step
+    asks first, if step_checks).
+    A job that fails leaves nothing: the analysis is then done again where it is needed, which raises or
+    warns there."""
+    import os
+
+    from .config import config_from_dict
+
+    before, after, paths = [], [], set()
+    for build in builds:
+        try:
+            cfg = config_from_dict(build, where="build")
+            e = cfg.default_experiment()
+        except ModelError:
+            continue  # reported by the build
+        if e["step"] is not None:
+            continue
+        for k in LOOP_KINDS:
+            path = _cache_path(_loop_what(cfg, build, k, "jacobi", e["start_time"], None))
+            if path not in paths and not os.path.exists(path):
+                paths.add(path)
+                before.append(("loop", (build, k, "jacobi", e["start_time"], None, "build", None)))
+    if step_checks:
+        try:
+            blocks, starts, _ = _scenario_blocks(sc)
+            analyses = _scenario_analyses(sc, blocks, starts)
+        except _CHECK_ERRORS:
+            analyses = []
+        for i, (_, _, full, _, what, _) in enumerate(analyses):
+            path = _cache_path(what)
+            if _cache_path(full) in paths or os.path.exists(_cache_path(full)):
+                continue  # the limits are (or will be) there: check_step reads them
+            if path not in paths and not os.path.exists(path):
+                paths.add(path)
+                after.append(("scenario", (sc, i)))
+    return before, after
+
+
+def run_analysis(job) -> None:
+    """One job of pending_analyses, in a worker process: computes it into the disk cache; never raises."""
+    kind, args = job
+    try:
+        if kind == "loop":
+            loop_analysis(*args)
+        else:
+            sc, i = args
+            blocks, starts, _ = _scenario_blocks(sc)
+            _, _, _, _, what, quick = _scenario_analyses(sc, blocks, starts)[i]
+            _cached(what, quick)
+    except Exception:  # noqa: BLE001 - redone where it is needed, which reports it
+        pass
+
+
 def check_step(scenario, mds: dict | None = None) -> list[str]:
     """Warnings (texts naming the scenario file, the instances and the numbers) when the scenario's
     communication step exceeds the stability limit of its ordering for a loop of built-in models, or
     the stepSize that a prebuilt FMU's DefaultExperiment suggests.  mds: {instance: fmpy model
     description} (scenario.read_descriptions); None skips the prebuilt FMUs.  Never raises for the
-    analysis itself: a loop that cannot be analysed is reported as a warning."""
+    analysis itself: a loop that cannot be analysed is reported as a warning.  The analyses are cached
+    on disk (pending_analyses computes the missing ones in worker processes beforehand)."""
     sc = scenario
     warnings = []
     blocks, starts, skipped = _scenario_blocks(sc)
@@ -697,33 +851,18 @@ def check_step(scenario, mds: dict | None = None) -> list[str]:
         if hs is not None and sc.step > float(hs) * (1 + 1e-12):
             warnings.append(f"{sc.path}: scenario.step = {sc.step:g} s is larger than the stepSize {float(hs):g} s that "
                             f"instance {name}'s FMU suggests in its DefaultExperiment")
-    for group in _loop_groups(sc, blocks):
-        members = {n: blocks[n] for n in group}
-        conns = [(a, b) for a, b in sc.connections if a.split(".", 1)[0] in members and b.split(".", 1)[0] in members]
+    try:
+        analyses = _scenario_analyses(sc, blocks, starts)
+    except _CHECK_ERRORS as e:
+        return warnings + [f"{sc.path}: the step of the scenario's loops could not be checked: {e}"]
+    for group, members, what, compute, quick_what, quick in analyses:
         try:
-            roles = _standard_loop(sc, group, conns, blocks)
-            if roles is not None:
-                rev = {n: r for r, n in roles.items()}
-                rep = loop_analysis(sc.instances[roles["plant"]].build, sc.instances[roles["controller"]].model,
-                                    sc.ordering, sc.start_time, {rev[n]: starts[n] for n in group})
-            else:
-                what = {"scenario_loop": {n: {"model": sc.instances[n].model, "build": sc.instances[n].build,
-                                              "start": starts[n]} for n in group},
-                        "urdf": sorted({d for n in group for d in [urdf_digest(sc.instances[n].build)] if d}),
-                        "connections": conns, "ordering": sc.ordering, "t0": sc.start_time, "safety": SAFETY}
-
-                def compute(members=members, conns=conns, group=group):
-                    inputs, pover = {}, {}
-                    for n in group:
-                        b = members[n]
-                        psl, usl = b.pslices(), b.uslices()
-                        pover[n] = {k: v for k, v in starts[n].items() if k in psl}
-                        inputs[n] = {k: v for k, v in starts[n].items() if k in usl}
-                    comp = compose(members, conns, inputs=inputs, where=str(sc.path))
-                    return analyse(comp, comp.params_with(pover), (sc.ordering,), t0=sc.start_time).as_json()
-
+            rep = _read_cached(what)  # the limits, if a build or an earlier check computed them
+            if rep is None:
+                if _cached(quick_what, quick)["stable"]:
+                    continue
                 rep = _cached(what, compute)
-        except (ModelError, RuntimeError, ArithmeticError, ValueError, np.linalg.LinAlgError) as e:
+        except _CHECK_ERRORS as e:
             # e.g. a bare sign (boundary_layer = 0) has no finite Jacobian: nothing to linearize
             warnings.append(f"{sc.path}: the step of the loop {' + '.join(group)} could not be checked: {e}")
             continue

@@ -352,6 +352,9 @@ def test_stability_limit_of_each_ordering_matches_its_closed_form(ordering, fact
     h = S.largest_stable_step(rho, 1e-4, tol=1e-4)
     assert h == pytest.approx(factor / k, rel=2e-4), (ordering, h)
     assert not rho.stable(1.01 * factor / k) and rho.stable(0.99 * factor / k)
+    # the scenario check's question (is this step stable?) answered without bracketing the limit
+    assert S.stable_at(comp, comp.p0(), ordering, 0.99 * factor / k)["stable"]
+    assert not S.stable_at(comp, comp.p0(), ordering, 1.01 * factor / k)["stable"]
 
 
 def test_weight_group_reduction_keeps_every_eigenvalue():
@@ -383,6 +386,33 @@ def test_check_step_warns_naming_scenario_instances_and_numbers(tmp_path):
     assert any("plant_proposed <-> proposed" in s for s in w) and any("plant_comparison <-> comparison" in s for s in w)
     sc.step = 1e-4
     assert S.check_step(sc, {}) == []
+
+
+def test_step_checks_computed_ahead_are_what_check_step_reads(tmp_path, monkeypatch):
+    """robofmu run computes the scenario's step checks in its build workers (pending_analyses/run_analysis);
+    check_step then only reads them: with the analyses themselves made to fail, it still finds paper.toml's
+    1 ms stable for both loops.  A build table asks for its two Jacobi loops, which the check would also
+    read."""
+    from robofmu.cosim.scenario import parse_scenario
+
+    monkeypatch.setenv("ROBOFMU_CACHE", str(tmp_path / "fmus"))  # an empty stability cache beside it
+    sc = parse_scenario(os.path.join(ROOT, "scenarios", "paper.toml"))
+    before, after = S.pending_analyses(sc, [], True)
+    assert before == [] and [j[0] for j in after] == ["scenario", "scenario"]  # one per loop
+    for job in after:
+        S.run_analysis(job)
+    assert S.pending_analyses(sc, [], True) == ([], [])
+
+    def fail(*a, **k):
+        raise RuntimeError("computed again")
+
+    monkeypatch.setattr(S, "stable_at", fail)
+    monkeypatch.setattr(S, "analyse", fail)
+    assert S.check_step(sc, {}) == []
+    build = sc.instances["plant_proposed"].build
+    b, a = S.pending_analyses(sc, [build, build], False)
+    assert a == [] and [(j[0], j[1][1], j[1][2]) for j in b] == [("loop", "proposed", "jacobi"),
+                                                                  ("loop", "comparison", "jacobi")]
 
 
 # --------------------------------------------------------------------------------------------
