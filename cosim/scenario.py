@@ -465,12 +465,16 @@ def resolve_fmus(sc: Scenario, cache_dir: str | None = None, log=None, jobs: int
             # order, so they fill the cores the last builds leave) those of step_check; a failed build cancels
             # what has not started
             analyses = [ex.submit(run_analysis, j) for j in before]
-            # the wrapper object every build links, on the core the shorter analysis leaves (or beside the
-            # first build), so that no build waits for it
-            wrapper = ex.submit(fmucache.prebuild_wrapper, sc.fmi) if todo else None
             for fut in analyses:
                 fut.result()
-            futs = [(path, what, stem, ex.submit(_build_job, job, path)) for path, (what, stem, job) in items]
+            # longest first (the controllers' C is the largest), so that the last jobs are short ones; the
+            # wrapper object every build links second, beside the first build, so that no build waits for it
+            order = sorted(items, key=lambda item: _build_cost_rank(item[1][2]))
+            futs, wrapper = [], None
+            for k, (path, (what, stem, job)) in enumerate(order):
+                futs.append((path, what, stem, ex.submit(_build_job, job, path)))
+                if k == 0:
+                    wrapper = ex.submit(fmucache.prebuild_wrapper, sc.fmi)
             analyses = [ex.submit(run_analysis, j) for j in after]
             try:
                 for path, what, stem, fut in futs:
@@ -497,6 +501,15 @@ def resolve_fmus(sc: Scenario, cache_dir: str | None = None, log=None, jobs: int
             raise _build_error(sc, users[path], err)
         fmucache.store(what, stem, path, cache_dir)
     return out
+
+
+def _build_cost_rank(job) -> int:
+    """0 for the FMUs that take longest to build (controllers), 1 for plants and model files, 2 for sources."""
+    if job[0] != "builtin":
+        return 1
+    from ..robots.controllers import KINDS
+
+    return 0 if job[1] in KINDS else 1 if job[1] == "plant" else 2
 
 
 def _build_error(sc: Scenario, name: str, err: str) -> ScenarioError:
