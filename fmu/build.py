@@ -132,14 +132,17 @@ def _compile_error(cmd: list[str], r: subprocess.CompletedProcess) -> FmuBuildEr
     return FmuBuildError(f"compiling {cmd[-3]} failed (exit {r.returncode}): {' '.join(cmd)}", r.stderr, cmd)
 
 
-def wrapper_object(fmi_version: int = 2, extra_cflags: list[str] | None = None) -> tuple[str, str]:
+def wrapper_object(fmi_version: int = 2, extra_cflags: list[str] | None = None,
+                   fallback_dir: str | None = None) -> tuple[str, str]:
     """(path, compiler stderr) of the compiled FMI wrapper of `fmi_version` for these flags.
 
     The object does not depend on the model (RF_PRECOMPILED: it reaches the model through the
     descriptor rf_model), so it is compiled once per compiler, flags and wrapper sources (the key
     hashes them all) and kept in object_cache_dir().  Concurrent builds serialize on a lock file per
     key; the object is written to a temporary name and renamed, so a reader never sees half of one.
-    The stderr is that of the compile that made it (kept beside it), so warnings are never lost."""
+    The stderr is that of the compile that made it (kept beside it), so warnings are never lost.
+    If the cache folder cannot be written (a read-only home), the object is compiled into fallback_dir
+    (the build's own temporary folder) instead, as every build did before the object was shared."""
     flags = CFLAGS + list(extra_cflags or []) + ["-DRF_PRECOMPILED"]
     hdir = fmi_header_dir(fmi_version)
     h = hashlib.sha256()
@@ -150,10 +153,17 @@ def wrapper_object(fmi_version: int = 2, extra_cflags: list[str] | None = None) 
             h.update(f.encode() + b"\0" + fh.read())
     key = h.hexdigest()[:20]
     d = object_cache_dir()
-    os.makedirs(d, exist_ok=True)
+    try:
+        os.makedirs(d, exist_ok=True)
+        lock = open(os.path.join(d, f"{os.path.splitext(WRAPPERS[fmi_version])[0]}-{key}.o.lock"), "a")
+    except OSError:
+        if fallback_dir is None:
+            raise
+        d = fallback_dir
+        lock = open(os.path.join(d, "wrapper.lock"), "a")
     obj = os.path.join(d, f"{os.path.splitext(WRAPPERS[fmi_version])[0]}-{key}.o")
     log = obj + ".stderr"
-    with open(obj + ".lock", "a") as lock:
+    with lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if not (os.path.isfile(obj) and os.path.isfile(log)):
             fd, tmp = tempfile.mkstemp(dir=d, suffix=".o.part")
@@ -307,7 +317,8 @@ def build_fmu(block: Block, fmu_path: str, model_identifier: str | None = None, 
         # concurrent build that is compiling the wrapper is likely done when this one needs it)
         model_flags = list(extra_cflags or []) + ["-DRF_PRECOMPILED"]
         warnings = compile_sources(src, ["model.c", casadi_c_name], [casadi_c_name], so, os.path.join(tmp, "obj"),
-                                   model_flags, jobs, objects=lambda: [wrapper_object(fmi_version, extra_cflags)])
+                                   model_flags, jobs,
+                                   objects=lambda: [wrapper_object(fmi_version, extra_cflags, tmp)])
         t2 = time.perf_counter()
         fd, tmp_zip = tempfile.mkstemp(prefix=f".{mid}_", suffix=".fmu.part", dir=out_dir)
         os.close(fd)
@@ -326,7 +337,7 @@ def build_fmu(block: Block, fmu_path: str, model_identifier: str | None = None, 
                 shutil.rmtree(kept)
             shutil.copytree(root, kept)
             shutil.copytree(os.path.join(tmp, "obj"), os.path.join(kept, "obj"))
-            shutil.copyfile(wrapper_object(fmi_version, extra_cflags)[0],
+            shutil.copyfile(wrapper_object(fmi_version, extra_cflags, tmp)[0],
                             os.path.join(kept, "obj", os.path.splitext(wrapper)[0] + ".o"))
         c_bytes = sum(os.path.getsize(os.path.join(src, f)) for f in
                       (casadi_c_name, os.path.basename(gen.h_file), "model.c", "model.h"))

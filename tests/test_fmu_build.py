@@ -262,6 +262,11 @@ def test_wrapper_object_compiled_once_and_model_free(tmp_path, monkeypatch):
     assert all(p.returncode == 0 for p in procs) and len(paths) == 1
     assert "rf_model" in _undefined_symbols(paths.pop())
     assert not [f for f in os.listdir(object_cache_dir()) if ".part" in f]
+    # a cache that cannot be written (here: its parent is a file) does not stop a build
+    (tmp_path / "blocked").write_text("")
+    monkeypatch.setenv("ROBOFMU_CACHE", str(tmp_path / "blocked" / "fmus"))
+    r = build_fmu(tb.toy_plant(), str(tmp_path / "plant_nocache.fmu"), extra_cflags=flags)
+    assert os.path.getsize(r.path) > 0 and r.compiler_warnings == ""
 
 
 def test_only_fmi2_symbols_exported(toys):
