@@ -1,6 +1,6 @@
 """robofmu.cosim.cstep: compile and bind the C inner loop (cosim/c/stepper.c) the master can use.
 
-The library is built once per source version with the system C compiler into the robofmu cache
+The library is built once per source, compiler and flags (its name hashes them) into the robofmu cache
 (`$ROBOFMU_CACHE/../stepper` or ~/.cache/robofmu/stepper), written to a temporary name and renamed.
 Without a compiler, `load()` returns None and the master keeps its pure-Python loop.
 """
@@ -56,8 +56,10 @@ def load():
         return _LIB
     _TRIED = True
     cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
-    with open(_SRC, "rb") as fh:
-        tag = hashlib.sha256(fh.read()).hexdigest()[:16]
+    # -O2: -O3 measured 169 instructions per exchange more on paper.toml (callgrind, 61 908 against 61 739)
+    flags = ["-std=c99", "-O2", "-fPIC", "-shared", "-fvisibility=hidden", "-ffp-contract=off", "-Wall", "-Wextra"]
+    with open(_SRC, "rb") as fh:  # the library's name: its source, compiler and flags
+        tag = hashlib.sha256(fh.read() + "\0".join([str(cc), *flags]).encode()).hexdigest()[:16]
     d = _cache_dir()
     so = os.path.join(d, f"stepper-{tag}.so")
     if not os.path.isfile(so):
@@ -67,8 +69,7 @@ def load():
         fd, tmp = tempfile.mkstemp(dir=d, suffix=".so")
         os.close(fd)
         try:
-            subprocess.run([cc, "-std=c99", "-O2", "-fPIC", "-shared", "-fvisibility=hidden", "-ffp-contract=off", "-Wall", "-Wextra",
-                            "-o", tmp, _SRC, "-lm"], check=True, capture_output=True, text=True)
+            subprocess.run([cc, *flags, "-o", tmp, _SRC, "-lm"], check=True, capture_output=True, text=True)
             os.replace(tmp, so)
         except (subprocess.CalledProcessError, OSError):
             return None
