@@ -460,23 +460,24 @@ def resolve_fmus(sc: Scenario, cache_dir: str | None = None, log=None, jobs: int
         from ..robots.stability import run_analysis
 
         ctx = mp.get_context("fork") if sys.platform.startswith("linux") else mp.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as ex:
+        from ..codegen.pool import quiet_worker
+
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=quiet_worker) as ex:
             # the analyses the DefaultExperiment needs first, then the builds, then (the pool runs its queue in
             # order, so they fill the cores the last builds leave) those of step_check; a failed build cancels
             # what has not started
-            analyses = [ex.submit(run_analysis, j) for j in before]
-            for fut in analyses:
-                fut.result()
-            # longest first (the controllers' C is the largest), so that the last jobs are short ones; the
-            # wrapper object every build links second, beside the first build, so that no build waits for it
-            order = sorted(items, key=lambda item: _build_cost_rank(item[1][2]))
-            futs, wrapper = [], None
-            for k, (path, (what, stem, job)) in enumerate(order):
-                futs.append((path, what, stem, ex.submit(_build_job, job, path)))
-                if k == 0:
-                    wrapper = ex.submit(fmucache.prebuild_wrapper, sc.fmi)
-            analyses = [ex.submit(run_analysis, j) for j in after]
             try:
+                for fut in [ex.submit(run_analysis, j) for j in before]:
+                    fut.result()
+                # longest first (the controllers' C is the largest), so that the last jobs are short ones; the
+                # wrapper object every build links second, beside the first build, so that no build waits for it
+                order = sorted(items, key=lambda item: _build_cost_rank(item[1][2]))
+                futs, wrapper = [], None
+                for k, (path, (what, stem, job)) in enumerate(order):
+                    futs.append((path, what, stem, ex.submit(_build_job, job, path)))
+                    if k == 0:
+                        wrapper = ex.submit(fmucache.prebuild_wrapper, sc.fmi)
+                analyses = [ex.submit(run_analysis, j) for j in after]
                 for path, what, stem, fut in futs:
                     err = fut.result()
                     if err:

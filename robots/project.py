@@ -39,6 +39,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 
 from ..codegen.errors import ModelError, RobofmuError
+from ..codegen.pool import quiet_worker
 from ..fmu.build import CC, CFLAGS, BuildResult, FmuBuildError, build_fmu
 from ..fmu.verify import VerifyError, VerifyReport, format_report, verify_fmu
 from .config import BuildConfig, config_from_dict, load_config
@@ -239,7 +240,7 @@ def build_all(out_dir: str, config_path: str | None = None, step_size: float | N
             results[stem] = _build_one(raw, stem, paths[stem], experiment, 2, cflags, fmi_version)
     else:
         ctx = mp.get_context("fork") if sys.platform.startswith("linux") else mp.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=min(jobs, len(FMUS)), mp_context=ctx) as ex:
+        with ProcessPoolExecutor(max_workers=min(jobs, len(FMUS)), mp_context=ctx, initializer=quiet_worker) as ex:
             futs = {stem: ex.submit(_build_worker, raw, stem, paths[stem], experiment, 1, cflags, fmi_version)
                     for stem in FMUS}
             for stem, fut in futs.items():

@@ -551,8 +551,11 @@ def _loop_analyses(build: dict, kinds, ordering: str, t0: float, where: str, bas
     if jobs > 1 and not mp.current_process().daemon and hasattr(os, "fork"):
         from concurrent.futures import ProcessPoolExecutor
 
+        from ..codegen.pool import quiet_worker
+
         try:
-            with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("fork")) as ex:
+            with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("fork"),
+                                     initializer=quiet_worker) as ex:
                 list(ex.map(_loop_job, [(build, k, ordering, t0, None, where, base_dir) for k in todo]))
         except Exception:  # noqa: BLE001 - a worker that failed is redone below, where its error is raised
             pass

@@ -65,6 +65,63 @@ def test_ctrl_c_during_run_keeps_partial_results_marked(tmp_path, cache):
     assert t["_status"] == "interrupted" and 1 < t["time"].size < 2000001
 
 
+POOL_SCRIPT = """
+import os, signal, sys, time
+import multiprocessing as mp
+from concurrent.futures import ProcessPoolExecutor
+from robofmu.codegen.pool import quiet_worker
+init = quiet_worker if sys.argv[1] == "quiet" else None
+with ProcessPoolExecutor(2, mp_context=mp.get_context("fork"), initializer=init) as ex:
+    busy = ex.submit(time.sleep, 30)  # one worker busy, the other idle in the pool's queue
+    time.sleep(1.0)
+    pids = list(ex._processes)
+    for pid in pids:
+        os.kill(pid, signal.SIGINT)
+    try:
+        busy.result(timeout=20)
+    except BaseException as e:
+        print(type(e).__name__)
+"""
+
+
+@pytest.mark.parametrize("mode", ["quiet", "default"])
+def test_pool_workers_end_silently_on_ctrl_c(mode):
+    """What quiet_worker is for: a terminal's Ctrl-C reaches every worker of a pool; without it the idle worker
+    prints the traceback of its KeyboardInterrupt (the run's one-line message then drowns in it)."""
+    r = subprocess.run([sys.executable, "-c", POOL_SCRIPT, mode], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    if mode == "quiet":
+        assert "Traceback" not in r.stderr and "KeyboardInterrupt" not in r.stderr, r.stderr
+        assert r.stdout.strip() == "BrokenProcessPool"  # the busy worker is gone, not finishing its job
+    else:  # the behaviour it prevents, so that this test notices if Python changes it
+        assert "Traceback" in r.stderr and "KeyboardInterrupt" in r.stderr
+
+
+def test_ctrl_c_during_a_cold_build_is_one_line_and_leaves_only_whole_files(tmp_path):
+    """Ctrl-C while the step analyses and FMU builds run in their two worker processes (an empty cache):
+    exit 130 at once, the parent's one line and no traceback from it or from a worker (codegen/pool.py
+    quiet_worker); every FMU in the cache is a whole archive and no temporary file passes for a result."""
+    cache = tmp_path / "fmus"
+    p = subprocess.Popen([sys.executable, "-m", "robofmu.cosim.cli", "run", PAPER, "--out", str(tmp_path / "out"),
+                          "--no-plots"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         start_new_session=True, env={**os.environ, "ROBOFMU_CACHE": str(cache)})
+    deadline = time.time() + 120
+    while time.time() < deadline and not (tmp_path / "objects").exists():  # the pool has started working
+        time.sleep(0.05)
+    time.sleep(1.0)
+    os.killpg(p.pid, signal.SIGINT)
+    t = time.time()
+    stdout, stderr = p.communicate(timeout=120)
+    assert p.returncode == 130, (p.returncode, stderr[-2000:])
+    assert time.time() - t < 10  # nobody waits for the builds and analyses to finish
+    assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr, stderr[-3000:]
+    assert stderr.strip().splitlines()[-1] == "robofmu run: interrupted", stderr[-2000:]
+    fmus = [os.path.join(d, f) for d, _, fs in os.walk(cache) for f in fs]
+    assert all(zipfile.is_zipfile(f) for f in fmus if f.endswith(".fmu"))
+    assert not [f for f in fmus if f.endswith(".part")]
+    assert not (tmp_path / "out" / "results.parquet").exists()
+
+
 def test_ctrl_c_during_reference_keeps_what_was_computed(tmp_path):
     out = tmp_path / "ref"
     p = subprocess.Popen([sys.executable, "-m", "robofmu.cosim.cli", "reference", "--controller", "proposed",
