@@ -532,9 +532,17 @@ def _loop_what(cfg, build: dict, kind: str, ordering: str, t0: float, starts: di
             "t0": t0, "safety": SAFETY}
 
 
-def _loop_job(args) -> dict:
-    """loop_analysis in a worker process (build_report); the result is also written to the disk cache."""
-    return loop_analysis(*args)
+def _missing_loops(cfg, build: dict, kinds, ordering: str, t0: float, where: str = "build",
+                   base_dir: str | None = None) -> list[tuple[str, tuple]]:
+    """[(cache path, run_analysis job)] of the paper loops of `kinds` whose analysis the disk cache lacks."""
+    import os
+
+    out = []
+    for k in kinds:
+        path = _cache_path(_loop_what(cfg, build, k, ordering, t0, None))
+        if not os.path.exists(path):
+            out.append((path, ("loop", (build, k, ordering, t0, None, where, base_dir))))
+    return out
 
 
 def _loop_analyses(build: dict, kinds, ordering: str, t0: float, where: str, base_dir: str | None) -> dict:
@@ -546,7 +554,7 @@ def _loop_analyses(build: dict, kinds, ordering: str, t0: float, where: str, bas
     from .config import config_from_dict
 
     cfg = config_from_dict(build, where=where, base_dir=base_dir)
-    todo = [k for k in kinds if not os.path.exists(_cache_path(_loop_what(cfg, build, k, ordering, t0, None)))]
+    todo = [job for _, job in _missing_loops(cfg, build, kinds, ordering, t0, where, base_dir)]
     jobs = min(len(todo), os.cpu_count() or 1)
     if jobs > 1 and not mp.current_process().daemon and hasattr(os, "fork"):
         from concurrent.futures import ProcessPoolExecutor
@@ -556,7 +564,7 @@ def _loop_analyses(build: dict, kinds, ordering: str, t0: float, where: str, bas
         try:
             with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("fork"),
                                      initializer=quiet_worker) as ex:
-                list(ex.map(_loop_job, [(build, k, ordering, t0, None, where, base_dir) for k in todo]))
+                list(ex.map(run_analysis, todo))
         except Exception:  # noqa: BLE001 - a worker that failed is redone below, where its error is raised
             pass
     return {kind: loop_analysis(build, kind, ordering, t0, where=where, base_dir=base_dir) for kind in kinds}
@@ -801,11 +809,10 @@ def pending_analyses(sc, builds: list, step_checks: bool = True) -> tuple[list, 
             continue  # reported by the build
         if e["step"] is not None:
             continue
-        for k in LOOP_KINDS:
-            path = _cache_path(_loop_what(cfg, build, k, "jacobi", e["start_time"], None))
-            if path not in paths and not os.path.exists(path):
+        for path, job in _missing_loops(cfg, build, LOOP_KINDS, "jacobi", e["start_time"]):
+            if path not in paths:
                 paths.add(path)
-                before.append(("loop", (build, k, "jacobi", e["start_time"], None, "build", None)))
+                before.append(job)
     if step_checks:
         try:
             blocks, starts, _ = _scenario_blocks(sc)
