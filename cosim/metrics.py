@@ -158,3 +158,32 @@ def scenario_metrics(table: dict, res) -> dict:
         vals = [one_metric(spec, t, np.asarray(res.data[:, j], dtype=float)) for j in idx]
         out[name] = None if not idx else vals[0] if len(idx) == 1 and res.columns[idx[0]] == spec["signal"] else vals
     return out
+
+
+def held_integral(t, x, window=None, square: bool = False):
+    """The exact integral over `window` = [a, b] (default: the recorded span) of a *held* signal: x[k] over
+    [t[k], t[k+1]), the zero-order hold a co-simulation master applies to an exchanged value over each
+    communication step (the last row is the value at the end and holds over no interval).  square:
+    the integral of x^2 (a control effort, integral of tau^2 dt).  One value per column of a 2-D x;
+    None if the window leaves the recorded span, fewer than two rows are recorded, or a value is not finite.
+
+    It is exact when the rows are the hold instants (every exchange recorded); the trapezoidal rule on the
+    same rows (one_metric's "integral") is exact for a signal linear between them instead."""
+    t = np.asarray(t, dtype=float)
+    x = np.asarray(x, dtype=float)
+    vec = x.ndim == 2
+    x2 = x if vec else x[:, None]
+    if t.size < 2 or x2.shape[0] != t.size:
+        return None
+    a, b = (float(t[0]), float(t[-1])) if window is None else (float(window[0]), float(window[1]))
+    tol = 1e-9 * max(1.0, abs(float(t[-1])))
+    if a < t[0] - tol or b > t[-1] + tol or b < a:
+        return None
+    dt = np.clip(np.minimum(t[1:], b) - np.maximum(t[:-1], a), 0.0, None)  # each hold interval's part of [a, b]
+    used = dt > 0
+    v = x2[:-1][used]
+    if not np.all(np.isfinite(v)):
+        return None
+    v = v * v if square else v
+    out = (dt[used][:, None] * v).sum(axis=0)
+    return [float(s) for s in out] if vec else float(out[0])

@@ -6,7 +6,15 @@ co-simulates the paper's Section 4 graph with continuous-time controllers (scena
 RK4 controllers, gauss-seidel-pc at 0.2 ms, which reproduces the monolithic CVODES reference to five
 digits; scenarios/paper.toml runs the controllers at 1 kHz instead) and the variants the claims
 need (conditions, parts of the proposed controller removed, the comparison controller with the bare
-sign, a 200 s horizon), prints every claim's numbers and verdict, and writes DIR/claims.json.
+sign, a 200 s horizon, other lc; the 1 kHz graph itself and the monolithic reference's first 0.1 s for
+the figures' start-up), prints every claim's numbers and verdict, and writes DIR/claims.json.
+
+Effort and peaks are those of the torque the plants receive.  A co-simulation holds each exchanged
+torque over the step (gauss-seidel-pc: the mean of the predictor's and the corrector's), so the nominal
+run carries an effort meter per loop (`effort_meter`, a model of this file: an FMU beside the plant that
+integrates the same held torque exactly) and keeps the torque of every exchange for the peaks; the
+continuous torque between exchanges is the monolithic reference's (robots/reference.py, located on a
+fine grid).
 
 Each claim is a `Claim`: where the paper says it, what it says, what is measured, which runs it needs
 and a function of those runs' signals that returns its numbers and a verdict computed from them by a
@@ -126,16 +134,21 @@ def rbf_features(sig, centres, eta):
 
 
 def paper_graph(loops=("proposed", "comparison"), stop_time: float = 40.0, builds: dict | None = None,
-                starts: dict | None = None, mass_scale: float = 1.0):
-    """The paper scenario (PAPER_SCENARIO) as a Scenario with only the given loops ('proposed',
-    'comparison', 'model_based': the model-based tau_0 of eq. 13 with the true f, an ideal baseline),
-    a horizon, per-instance build overrides {instance: table} (controller settings under
-    controller.<kind>, so they are checked for that kind only), start values {instance: {var: value}}
-    and every plant's masses and inertias scaled by mass_scale (the controllers keep the nominal model)."""
+                starts: dict | None = None, mass_scale: float = 1.0, scenario=None, build: dict | None = None,
+                meters: bool = False):
+    """The paper scenario (PAPER_SCENARIO, or `scenario`: scenarios/paper.toml for the 1 kHz digital
+    controllers) as a Scenario with only the given loops ('proposed', 'comparison', 'model_based': the
+    model-based tau_0 of eq. 13 with the true f, an ideal baseline), a horizon, per-instance build overrides
+    {instance: table} (controller settings under controller.<kind>, so they are checked for that kind only),
+    overrides of the shared [build] table (`build`, merged section by section: {"arm": {"lc": [...]}} changes
+    the plant and the controllers' nominal model alike), start values {instance: {var: value}} and every
+    plant's masses and inertias scaled by mass_scale (the controllers keep the nominal model).  meters: an
+    effort meter (effort_meter) on every loop's torque, `effort_<loop>`."""
     from ..cosim.scenario import load_with_base, scenario_from_dict
     from .arm import paper_arm
 
-    d = copy.deepcopy(load_with_base(str(PAPER_SCENARIO)))
+    path = str(scenario or PAPER_SCENARIO)
+    d = copy.deepcopy(load_with_base(path))
     conns = list(d["scenario"]["connections"])
     if "model_based" in loops:
         d["instances"]["plant_model_based"] = {"model": "plant"}
@@ -146,8 +159,14 @@ def paper_graph(loops=("proposed", "comparison"), stop_time: float = 40.0, build
         if loop not in loops:
             del d["instances"][loop], d["instances"]["plant_" + loop]
             conns = [c for c in conns if loop not in c.replace("model_based", "")]
+    if meters:
+        for loop in loops:
+            d["instances"][f"effort_{loop}"] = {"model": f"{os.path.abspath(__file__)}:effort_meter"}
+            conns.append(f"{loop}.tau -> effort_{loop}.tau")
     d["scenario"]["connections"] = conns
     d["scenario"]["stop_time"] = float(stop_time)
+    for section, table in (build or {}).items():
+        d.setdefault("build", {}).setdefault(section, {}).update(copy.deepcopy(table))
     for inst, table in (builds or {}).items():
         d["instances"][inst]["build"] = copy.deepcopy(table)
     if mass_scale != 1.0:
@@ -157,7 +176,7 @@ def paper_graph(loops=("proposed", "comparison"), stop_time: float = 40.0, build
                 {"m": [k.mass * mass_scale for k in arm.links], "I": [k.inertia * mass_scale for k in arm.links]})
     for inst, st in (starts or {}).items():
         d["instances"][inst].setdefault("start", {}).update(copy.deepcopy(st))
-    return scenario_from_dict(d, str(PAPER_SCENARIO))
+    return scenario_from_dict(d, path)
 
 
 def components(**off) -> dict:
@@ -165,12 +184,39 @@ def components(**off) -> dict:
     return {"controller": {"proposed": {"components": {k: bool(v) for k, v in off.items()}}}}
 
 
-def run_graph(sc, cache_dir: str | None = None) -> dict:
-    """Co-simulate a Scenario in memory; {loop: signal dict} (robots/report.py) with its summary metrics."""
+def effort_meter():
+    """The effort meter, a model file entry (`model = ".../robots/claims.py:effort_meter"`): its state
+    integrates the square of its input, E' = tau^2, by Euler steps, which are exact for an input held over the
+    step.  Connected to a controller's torque beside the plant, it receives exactly what the plant receives:
+    under Gauss-Seidel and Jacobi the exchanged torque held over the step, under gauss-seidel-pc the mean of
+    the predictor's and the corrector's torque (which no output records), so E(t) is the effort the plant
+    received up to t, to rounding, whatever the output interval."""
+    from robofmu.codegen.model import Model
+
+    m = Model("effort_meter", "integral of the squared input as the master applies it (held over each step)",
+              integrator="euler")
+    tau = m.input("tau", 0.0, size=2, unit="N.m", description="the torque a plant receives")
+    E = m.state("E", 0.0, size=2, unit="N2.m2.s", description="integral of tau^2 dt since the start")
+    m.der(E, tau * tau)
+    m.output("effort", E, unit="N2.m2.s", description="integral of tau^2 dt since the start")
+    return m
+
+
+def run_graph(sc, cache_dir: str | None = None, exchanges: bool = False) -> dict:
+    """Co-simulate a Scenario in memory; {loop: signal dict} (robots/report.py) with its summary metrics.
+
+    A loop with an effort meter (paper_graph(meters=True)) gets sig["effort_cum"], the meter's integral of the
+    torque the plant received, and its metrics take the effort from it.  exchanges: record every exchange
+    (output_interval = step) and keep the torque of each in sig["exchanges"] = {"time", "tau"}; the other
+    signals are then taken at the scenario's own output interval, the same rows (bit for bit) as a run that
+    records only those."""
     from .provider import paper_final_variables, paper_loops
     from ..cosim.run import prepare, simulate
     from .reference import metric_windows, summary_metrics
 
+    every = sc.record_every
+    if exchanges:
+        sc.output_interval = sc.step
     # prepare + simulate + the paper loops: `robofmu run` without its output folder and its step advice
     sc, fmus, mds = prepare(sc, cache_dir)
     res = simulate(sc, fmus, progress=False, quiet=True, final=paper_final_variables(sc, mds))
@@ -179,15 +225,38 @@ def run_graph(sc, cache_dir: str | None = None) -> dict:
     out = {}
     for c, sig in paper_loops(sc, res, mds).items():
         sig = dict(sig)
+        if exchanges:
+            sig["exchanges"] = {"time": sig["time"], "tau": sig["tau"]}
+            rows = np.arange(0, sig["time"].size, every)
+            if rows[-1] != sig["time"].size - 1:
+                rows = np.append(rows, sig["time"].size - 1)
+            sig = {k: (v[rows] if isinstance(v, np.ndarray) and v.shape[:1] == res.time.shape else v)
+                   for k, v in sig.items()}
+            if every > 1:
+                sig["tau_held"] = False  # the rows kept are not every exchange
+        if f"effort_{c}" in sc.instances and res.has(f"effort_{c}", "effort"):
+            e = res.get(f"effort_{c}", "effort")
+            sig["effort_cum"], sig["effort_cum_method"] = (e[rows] if exchanges else e), "meter"
         sig["metrics"] = summary_metrics(sig, windows=metric_windows(sc.start_time, sc.stop_time))
         out[c] = sig
     return out
 
 
-# The runs the claims need: name -> (what it is, keyword arguments of paper_graph)
+DIGITAL_SCENARIO = REPO / "scenarios" / "paper.toml"
+PAPER_LC = (0.35, 0.31)  # the paper arm's link lengths l_i (robots/arm.py); lc_i = fraction x l_i
+LC_FRACTIONS = (0.25, 0.5, 0.75, 1.0)
+
+
+def _lc(fraction: float) -> dict:
+    return {"arm": {"preset": "paper_2link", "lc": [fraction * x for x in PAPER_LC]}}
+
+
+# The runs the claims need: name -> (what it is, keyword arguments of paper_graph; "exchanges": run_graph's
+# option, "reference": instead the monolithic CVODES loops over that horizon)
 RUNS = {
-    "nominal": ("the paper's Section 4 graph, 40 s, with the model-based tau_0 loop added",
-                dict(loops=("proposed", "comparison", "model_based"))),
+    "nominal": ("the paper's Section 4 graph, 40 s, with the model-based tau_0 loop added, every exchange's torque "
+                "kept and an effort meter on every loop",
+                dict(loops=("proposed", "comparison", "model_based"), meters=True, exchanges=True)),
     "mass": ("the same with every plant's m and I x 1.3 (controllers keep the nominal model)",
              dict(loops=("proposed", "comparison", "model_based"), mass_scale=1.3)),
     "disturbance": ("the same with the disturbance force doubled (disturbance.scale = 2)",
@@ -206,14 +275,39 @@ RUNS = {
     "eps_bar": ("the proposed controller with eps_bar = 0.5 N m in the observer (eqs. 20, 23), 10 s",
                 dict(loops=("proposed",), stop_time=10.0, starts={"proposed": {"eps_bar": [0.5, 0.5]}})),
     "long": ("the proposed and comparison controllers over 200 s", dict(stop_time=200.0)),
+    "digital": ("the paper's graph as scenarios/paper.toml runs it: 1 kHz digital controllers (exponential Euler), "
+                "Gauss-Seidel every 1 ms, 40 s", dict(scenario=DIGITAL_SCENARIO)),
+    "reference_start": ("the monolithic loops of both controllers (CVODES, rtol 1e-10) over the first 0.1 s",
+                        dict(reference=0.1)),
+    **{f"lc_{f:g}": (f"lc = {f:g} l for the plant and the controllers' model, 40 s", dict(build=_lc(f)))
+       for f in LC_FRACTIONS if f != 0.5},
 }
+
+
+def reference_runs(t_end: float) -> dict:
+    """{kind: signal dict with its summary metrics} of the monolithic CVODES loops of both controllers."""
+    from .config import BuildConfig
+    from .reference import closed_loop_signals, metric_windows, paper_loop, simulate_cvodes, summary_metrics
+
+    out = {}
+    for kind in ("proposed", "comparison"):
+        cl = paper_loop(BuildConfig(), kind)
+        sig = closed_loop_signals(cl, simulate_cvodes(cl, t_end, 1e-3))
+        sig["metrics"] = summary_metrics(sig, windows=metric_windows(0.0, t_end))
+        out[kind] = sig
+    return out
 
 
 def run_all(names, cache_dir: str | None = None, log=None) -> dict:
     out = {}
     for name in names:
         t0 = time.perf_counter()
-        out[name] = run_graph(paper_graph(**RUNS[name][1]), cache_dir)
+        kw = dict(RUNS[name][1])
+        if "reference" in kw:
+            out[name] = reference_runs(kw["reference"])
+        else:
+            exchanges = kw.pop("exchanges", False)
+            out[name] = run_graph(paper_graph(**kw), cache_dir, exchanges=exchanges)
         if log:
             log(f"run {name}: {RUNS[name][0]} ({time.perf_counter() - t0:.1f} s)")
     return out
@@ -330,6 +424,7 @@ def check_weights(R):
         out[c]["max_W_norm_30_40s_of_200s_run"] = np.max(window(sl["time"], sl["W_norm"], 30.0, 40.0), 0)
     p, c = out["proposed"], out["comparison"]
     bounded = all(np.all(out[k]["max_W_norm_150_200s"] <= 1.5 * np.max(out[k]["max_W_norm"])) for k in out)
+    out["digital_1kHz"] = weights_digital_against_continuous(R)
     converges = np.all(p["relative_variation_last_quarter"] <= 0.1)
     verdict = HOLDS if (bounded and converges) else CONDITIONAL if bounded else FAILS
     reason = (f"bounded: yes (max ||W_i|| {p['max_W_norm'][0]:.2g}, {p['max_W_norm'][1]:.2g} N m over 40 s and "
@@ -340,8 +435,42 @@ def check_weights(R):
               f"comparison's vary by {100 * c['relative_variation_last_quarter'][0]:.0f} % and "
               f"{100 * c['relative_variation_last_quarter'][1]:.0f} % (joint 1 within 10 % of its final level from "
               f"{c['convergence_time_10pct'][0]:.2g} s): the comparison's weights settle, the proposed controller's do not, "
-              "so 'faster than [6]' does not hold either. Condition: bounded, not convergent")
+              "so 'faster than [6]' does not hold either. Condition: bounded, not convergent. The 1 kHz run "
+              "(scenarios/paper.toml, Fig. 7 of `robofmu run`) ends with proposed ||W_i|| "
+              f"{out['digital_1kHz']['proposed']['end_ratio'][0]:.2f}x, {out['digital_1kHz']['proposed']['end_ratio'][1]:.2f}x "
+              "the continuous ones (the largest difference "
+              f"{100 * out['digital_1kHz']['proposed']['max_abs_difference_over_continuous_max'][0]:.0f} %, "
+              f"{100 * out['digital_1kHz']['proposed']['max_abs_difference_over_continuous_max'][1]:.0f} % of their maximum), "
+              "a difference set by the start-up and forgotten at the leakage rate gamma sigma = 0.02 1/s; the comparison's "
+              f"agree within {100 * np.max(out['digital_1kHz']['comparison']['max_abs_difference_over_continuous_max']):.1f} %")
     return out, verdict, reason
+
+
+def weights_digital_against_continuous(R) -> dict:
+    """The weight norms of the 1 kHz run (scenarios/paper.toml, what `robofmu run` draws in Fig. 7) against the
+    continuous-time run of the claims: their extremes, their values at the end, their largest difference, and
+    where the difference comes from: int z2 over the start (the adaptive law (18) integrates S z2), and the
+    difference per 5 s window times exp(gamma sigma t) (constant if the law only forgets what the start set)."""
+    out = {}
+    for c in ("proposed", "comparison"):
+        sd, sn = R["digital"][c], R["nominal"][c]
+        if sd["time"].shape != sn["time"].shape or not np.allclose(sd["time"], sn["time"]):
+            raise RuntimeError("the 1 kHz and the continuous runs do not share their output times")
+        t, Wd, Wn = sn["time"], sd["W_norm"], sn["W_norm"]
+        dW = np.abs(Wd - Wn)
+        e = window(t, np.ones_like(t), 0.0, 0.1).size
+        row = {"max_W_norm_1kHz": np.max(Wd, 0), "max_W_norm_continuous": np.max(Wn, 0),
+               "W_norm_at_end_1kHz": Wd[-1], "W_norm_at_end_continuous": Wn[-1], "end_ratio": Wd[-1] / Wn[-1],
+               "max_ratio": np.max(Wd, 0) / np.max(Wn, 0),
+               "max_abs_difference_over_continuous_max": np.max(dW, 0) / np.max(Wn, 0),
+               "int_z2_0_0.1s_1kHz": np.trapezoid(sd["z2"][:e], t[:e], axis=0),
+               "int_z2_0_0.1s_continuous": np.trapezoid(sn["z2"][:e], t[:e], axis=0)}
+        if c == "proposed":
+            rate = 0.1 * 0.2  # gamma sigma of the paper's adaptive law
+            scaled = [np.max(window(t, dW, a, a + 5.0), 0) * math.exp(rate * (a + 2.5)) for a in np.arange(5.0, 40.0, 5.0)]
+            row["max_difference_per_5s_times_exp_gamma_sigma_t"] = {"min": np.min(scaled, 0), "max": np.max(scaled, 0)}
+        out[c] = row
+    return out
 
 
 def check_approximation_error(R):
@@ -435,12 +564,28 @@ def check_paper_numbers(R):
     out = {"paper_abs": PAPER_SS_ERROR, "ours_max_abs_z1_30_40s": ours, "paper_over_ours": np.divide(PAPER_SS_ERROR, ours),
            "ours_mean_z1_30_40s": np.mean(w, 0), "ours_z1_at_40s": sp["z1"][-1]}
     ratio = out["paper_over_ours"]
+    # lc, which the paper does not give, moves the steady-state error (the observer's lag follows omega', and
+    # the gravity and Coriolis torques in omega scale with lc)
+    lc = {}
+    for f in LC_FRACTIONS:
+        run = R["nominal"] if f == 0.5 else R.get(f"lc_{f:g}")
+        if run is None:
+            continue
+        row = {"lc": [f * x for x in PAPER_LC]}
+        for c in ("proposed", "comparison"):
+            m = run[c]["metrics"]["max_abs_z1_ss"]
+            row[c] = {"max_abs_z1_30_40s": m, "relative_to_lc_half": np.divide(m, R["nominal"][c]["metrics"]["max_abs_z1_ss"])}
+        row["paper_over_ours"] = np.divide(PAPER_SS_ERROR, row["proposed"]["max_abs_z1_30_40s"])
+        lc[f"{f:g} l"] = row
+    out["lc_sensitivity"] = lc
     verdict = HOLDS if np.all((ratio >= 0.5) & (ratio <= 2.0)) else FAILS
     reason = (f"ours: max |z1| over [30, 40] s {ours[0]:.3g}, {ours[1]:.3g} rad, oscillating about zero (mean "
               f"{out['ours_mean_z1_30_40s'][0]:.2g}, {out['ours_mean_z1_30_40s'][1]:.2g} rad) with the trajectory's period; "
               f"the paper's -9.0e-6 and -1.2e-5 rad are {ratio[0]:.2g}x and {ratio[1]:.2g}x larger (criterion for "
               "'reproduced': within a factor 2). The paper's numbers depend on what it does not give (RBF centres, lc, "
-              "eps_bar, its solver); ours are converged (docs/model.md: co-simulation and CVODES agree to 5 digits)")
+              "eps_bar, its solver); ours are converged (docs/model.md: co-simulation and CVODES agree to 5 digits)"
+              + "".join(f"; with lc = {k} the paper's are {v['paper_over_ours'][0]:.2g}x, {v['paper_over_ours'][1]:.2g}x ours"
+                        for k, v in lc.items() if k != "0.5 l"))
     return out, verdict, reason
 
 
@@ -464,44 +609,154 @@ def check_why_better(R):
     return out, verdict, reason
 
 
+def sampled_loop_multipliers(h: float = 1e-3, discretization: str = "exponential-euler", kind: str = "proposed"):
+    """Eigenvalues of the paper loop's step map over one Gauss-Seidel exchange of h at the start state (plant,
+    controller), linearized from the Blocks the FMUs are made of: the torque set at t_k is held over the step
+    while the plant and the controller step.  Returns the eigenvalues away from 1 (|mu - 1| > 0.01)."""
+    import casadi as ca
+
+    from .config import config_from_dict
+
+    cfg = config_from_dict({"controller": {"discretization": discretization}})
+    P, Cb = cfg.make_block("plant"), cfg.make_block(kind, "controller")
+    T, D = cfg.make_block("trajectory"), cfg.make_block("disturbance")
+
+    def outs(blk, y):
+        return {k: y[sl] for k, sl in blk.yslices().items()}
+
+    def inputs(blk, vals):
+        return ca.vertcat(*[vals[k] if k in vals else ca.MX(blk.u0()[sl]) for k, sl in blk.uslices().items()])
+
+    t = 0.0
+    xp, xc = ca.MX.sym("xp", P.nx), ca.MX.sym("xc", Cb.nx)
+    yT = outs(T, T.output(t, ca.MX(0, 1), ca.MX(T.u0()), T.p0()))
+    yD = outs(D, D.output(t, ca.MX(0, 1), ca.MX(D.u0()), D.p0()))
+    yP = outs(P, P.output(t, xp, ca.MX(P.u0()), P.p0()))
+    uc = inputs(Cb, {"q": yP["q"], "qd": yP["qd"], "xd": yT["xd"], "xd_dot": yT["xd_dot"], "xd_ddot": yT["xd_ddot"]})
+    up = inputs(P, {"tau": outs(Cb, Cb.output(t, xc, uc, Cb.p0()))["tau"], "f": yD["f"]})
+    X = ca.vertcat(xp, xc)
+    X1 = ca.vertcat(P.step(t, h, xp, up, P.p0()), Cb.step(t, h, xc, uc, Cb.p0()))
+    x0p = np.asarray(P.init(P.p0(), P.u0())).ravel()
+    x0c = np.asarray(Cb.init(Cb.p0(), np.asarray(ca.Function("u", [xp], [uc])(x0p)).ravel())).ravel()
+    J = np.asarray(ca.Function("J", [X], [ca.jacobian(X1, X)])(np.concatenate([x0p, x0c])))
+    ev = np.linalg.eigvals(J)
+    ev = ev[np.abs(ev - 1) > 0.01]
+    return ev[np.argsort(ev.real)]
+
+
+def startup_alternation(R, h: float = 1e-3) -> dict:
+    """The 1 kHz run's start-up alternation (Fig. 6's joint-2 inset): its torque at 1-4 ms against the
+    continuous loop's (the CVODES reference), the per-sample ratio of its alternating part (the second
+    difference of the deviation from the reference), and the multipliers that predict it: 1 - h a with a the
+    fastest eigenvalue of (K2 + M(q0) (K1 + Ks)) M(q0)^-1 (the velocity-error loop: -K2 z2 and M alpha' act on
+    qd with slope K2 + M (K1 + Ks)), the observer's I - h diag(L0) M(q0)^-1, and the loop's step map from the
+    Blocks, for the digital (exponential-Euler) and the RK4 controllers at 1 ms and the RK4 ones at 0.2 ms."""
+    from .arm import paper_arm
+    from .plant import arm_dynamics
+
+    sd, sr = R["digital"]["proposed"], R["reference_start"]["proposed"]
+    k = np.arange(1, 5)
+    if not (np.allclose(sd["time"][k], k * h) and np.allclose(sr["time"][k], k * h)):
+        raise RuntimeError("the 1 kHz run and the reference do not share their first output times")
+    dev = sd["tau"][:25] - sr["tau"][:25]
+    a = dev[1:-1] - 0.5 * (dev[:-2] + dev[2:])  # the alternating part: the smooth deviation has no sign flips
+    ratio = a[1:] / a[:-1]
+    arm = paper_arm()
+    M = np.asarray(arm_dynamics(arm).mass_matrix(sd["q"][0], arm.parameter_vector()))
+    Minv = np.linalg.inv(M)
+    vel = np.linalg.eigvals((30.0 * np.eye(2) + (30.0 + 5.0) * M) @ Minv).real
+    obs = np.linalg.eigvals(np.diag([100.0, 10.0]) @ Minv).real
+    from ..cosim.metrics import held_integral
+
+    effort = {c: held_integral(R["digital"][c]["time"], R["digital"][c]["tau"], [0.0, 0.1], square=True)
+              for c in ("proposed", "comparison")}
+    return {"tau_joint2_1_4ms_1kHz": sd["tau"][k, 1], "tau_joint2_1_4ms_continuous": sr["tau"][k, 1],
+            "int_tau2_0_0.1s_1kHz_held": effort,
+            "alternating_part_joint2_1_10ms": a[:10, 1], "alternating_ratio_joint2_3_10ms": ratio[1:9, 1],
+            "alternating_ratio_joint2_median_3_10ms": float(np.median(ratio[1:9, 1])),
+            "velocity_loop_rates_per_s": np.sort(vel), "predicted_multiplier_1_minus_h_a": 1 - h * np.max(vel),
+            "observer_rates_per_s": np.sort(obs), "observer_multipliers": 1 - h * np.sort(obs),
+            "step_map_multipliers_exponential_euler_1ms": sampled_loop_multipliers(h, "exponential-euler").real,
+            "step_map_multipliers_rk4_1ms": sampled_loop_multipliers(h, "rk4").real,
+            "step_map_multipliers_rk4_0.2ms": sampled_loop_multipliers(2e-4, "rk4").real}
+
+
 def check_initial_torque(R):
-    sp, sc = R["nominal"]["proposed"], R["nominal"]["comparison"]
+    """[0, 0.1] s from every exchange of the continuous run (every 0.2 ms; the output grid keeps one in 5), its
+    effort from the effort meters (what the plants received), and the continuous torque's own peak from the
+    CVODES reference; then the 1 kHz run's start-up (startup_alternation)."""
+    sp, sc = R["nominal"]["proposed"]["exchanges"], R["nominal"]["comparison"]["exchanges"]
     t = sp["time"]
     e = t <= 0.1 + 1e-12
-    out = {"proposed_abs_tau_at_0": np.abs(sp["tau"][0]), "comparison_abs_tau_at_0": np.abs(sc["tau"][0]),
-           "proposed_int_tau2_0_0.1s": np.trapezoid(sp["tau"][e] ** 2, t[e], axis=0),
-           "comparison_int_tau2_0_0.1s": np.trapezoid(sc["tau"][e] ** 2, t[e], axis=0),
-           "proposed_peak_0.01_0.1s": np.max(np.abs(window(t, sp["tau"], 0.01, 0.1)), 0),
-           "comparison_peak_0.01_0.1s": np.max(np.abs(window(t, sc["tau"], 0.01, 0.1)), 0)}
     tt, ap, ac = t[e], sp["tau"][e], sc["tau"][e]
+    mp, mc = R["nominal"]["proposed"], R["nominal"]["comparison"]
+    from .reference import effort_over
+
+    ep, how_p = effort_over(mp, (0.0, 0.1))
+    ec, how_c = effort_over(mc, (0.0, 0.1))
+    out = {"proposed_abs_tau_at_0": np.abs(ap[0]), "comparison_abs_tau_at_0": np.abs(ac[0]),
+           "exchange_step": float(t[1] - t[0]),
+           "proposed_int_tau2_0_0.1s": ep, "comparison_int_tau2_0_0.1s": ec, "effort_method": how_c,
+           "proposed_peak_0.01_0.1s": np.max(np.abs(window(tt, ap, 0.01, 0.1)), 0),
+           "comparison_peak_0.01_0.1s": np.max(np.abs(window(tt, ac, 0.01, 0.1)), 0)}
     out["times_the_larger_one_changes"] = crossings(tt, ac, ap)
-    out["fraction_of_0_0.1s_comparison_larger"] = np.mean(np.abs(ac) > np.abs(ap), axis=0)
+    out["fraction_of_0_0.1s_comparison_larger"] = np.mean(np.abs(ac[:-1]) > np.abs(ap[:-1]), axis=0)
     out["proposed_peak_0_0.1s"] = np.max(np.abs(ap), 0)
     out["comparison_peak_0_0.1s"] = np.max(np.abs(ac), 0)
+    out["proposed_peak_time"] = tt[np.argmax(np.abs(ap), 0)]
+    out["comparison_peak_time"] = tt[np.argmax(np.abs(ac), 0)]
+    rs = R["reference_start"]
+    out["reference_peak_0_0.1s"] = {c: rs[c]["metrics"]["peak_abs_tau"] for c in rs}
+    out["reference_peak_time"] = {c: rs[c]["metrics"]["peak_time_tau"] for c in rs}
+    out["reference_int_tau2_0_0.1s"] = {c: rs[c]["metrics"]["effort_tau2"] for c in rs}
+    rows = window(mp["time"], np.arange(mp["time"].size), 0.0, 0.1).astype(int)  # the 1 ms output grid
+    out["trapezoid_on_the_1ms_grid_int_tau2_0_0.1s"] = {
+        c: np.trapezoid(R["nominal"][c]["tau"][rows] ** 2, R["nominal"][c]["time"][rows], axis=0)
+        for c in ("proposed", "comparison")}
+    out["digital_1kHz_startup"] = startup_alternation(R)
     start_ok = np.all(out["comparison_peak_0_0.1s"] > out["proposed_peak_0_0.1s"])
     verdict = HOLDS if start_ok else CONDITIONAL
-    e2 = out["comparison_int_tau2_0_0.1s"] / out["proposed_int_tau2_0_0.1s"]
+    e2 = np.divide(ec, ep)
+    rp = out["reference_peak_0_0.1s"]["comparison"]
+    st = out["digital_1kHz_startup"]
     reason = (f"the largest amplitude in (0, 0.1) s is the proposed controller's, at t = 0 ({out['proposed_abs_tau_at_0'][0]:.3g}, "
-              f"{out['proposed_abs_tau_at_0'][1]:.3g} N m against {out['comparison_abs_tau_at_0'][0]:.3g}, "
-              f"{out['comparison_abs_tau_at_0'][1]:.3g} N m: alpha(0) has the extra -Ks S1(0), eqs. 9, 27); the comparison's "
+              f"{out['proposed_abs_tau_at_0'][1]:.3g} N m against the comparison's {out['comparison_peak_0_0.1s'][0]:.3g}, "
+              f"{out['comparison_peak_0_0.1s'][1]:.3g} N m, joint 1 at the exchange at {1e3 * out['comparison_peak_time'][0]:.2g} ms; "
+              f"its continuous torque peaks at {rp[0]:.3g} N m at {1e3 * out['reference_peak_time']['comparison'][0]:.2g} ms, "
+              "the CVODES reference; alpha(0) has the extra -Ks S1(0), eqs. 9, 27); the comparison's "
               f"|tau| is the larger on {100 * out['fraction_of_0_0.1s_comparison_larger'][0]:.0f} % of [0, 0.1] s (from "
               f"{out['times_the_larger_one_changes'][0][0]:.3g} s, apart from the zero crossing) and its overshoot peak over "
               f"[0.01, 0.1] s is larger ({out['comparison_peak_0.01_0.1s'][0]:.3g}, {out['comparison_peak_0.01_0.1s'][1]:.3g} "
-              f"against {out['proposed_peak_0.01_0.1s'][0]:.3g}, {out['proposed_peak_0.01_0.1s'][1]:.3g} N m); the energy "
-              f"int tau^2 over [0, 0.1] s of the comparison is {e2[0]:.3g}x, {e2[1]:.3g}x the proposed one's. Condition: "
-              "the statement holds for the overshoot after the first ~4 ms, not for the initial peak (criterion for "
-              "'holds': the comparison's peak over [0, 0.1] s is the larger)")
+              f"against {out['proposed_peak_0.01_0.1s'][0]:.3g}, {out['proposed_peak_0.01_0.1s'][1]:.3g} N m); the effort "
+              f"int tau^2 over [0, 0.1] s the plants received (effort meters) of the comparison is {e2[0]:.3g}x, {e2[1]:.3g}x "
+              "the proposed one's. Condition: the statement holds for the overshoot after the first ~4 ms, not for the "
+              "initial peak (criterion for 'holds': the comparison's peak over [0, 0.1] s is the larger). At 1 kHz "
+              f"(scenarios/paper.toml) the proposed joint-2 torque alternates at the start ({', '.join(f'{x:.3g}' for x in st['tau_joint2_1_4ms_1kHz'])} "
+              f"N m at 1-4 ms against {', '.join(f'{x:.3g}' for x in st['tau_joint2_1_4ms_continuous'])}), each deviation "
+              f"{st['alternating_ratio_joint2_median_3_10ms']:.2f} times the previous: the held torque's velocity loop, "
+              f"multiplier 1 - h a = {st['predicted_multiplier_1_minus_h_a']:.3f}")
     return out, verdict, reason
 
 
 def check_energy(R):
-    p, c = R["nominal"]["proposed"]["metrics"], R["nominal"]["comparison"]["metrics"]
-    ratio = np.divide(p["effort_tau2"], c["effort_tau2"])
-    out = {"proposed_effort_0_40s": p["effort_tau2"], "comparison_effort_0_40s": c["effort_tau2"], "ratio": ratio}
+    """The effort the plants received over the 40 s, from the effort meters (exact; the trapezoidal rule on
+    the 1 ms output grid, shown beside it, is what earlier releases printed)."""
+    from .reference import effort_over
+
+    mp, mc = R["nominal"]["proposed"], R["nominal"]["comparison"]
+    ep, how = effort_over(mp)
+    ec, _ = effort_over(mc)
+    ratio = np.divide(ep, ec)
+    trap = {c: [np.trapezoid(R["nominal"][c]["tau"][:, j] ** 2, R["nominal"][c]["time"]) for j in range(2)]
+            for c in ("proposed", "comparison")}
+    out = {"proposed_effort_0_40s": ep, "comparison_effort_0_40s": ec, "ratio": ratio, "method": how,
+           "trapezoid_on_the_1ms_grid": {"proposed": trap["proposed"], "comparison": trap["comparison"],
+                                         "ratio": np.divide(trap["proposed"], trap["comparison"])}}
     verdict = HOLDS if np.all(ratio <= 1.02) else FAILS
-    reason = (f"int tau^2 over 40 s: proposed {p['effort_tau2'][0]:.5g}, {p['effort_tau2'][1]:.4g}; comparison "
-              f"{c['effort_tau2'][0]:.5g}, {c['effort_tau2'][1]:.4g} N^2 m^2 s (ratio {ratio[0]:.4f}, {ratio[1]:.4f}; "
-              "criterion: <= 1.02). Both pay for the same gravity and disturbance; the effort is the same within 0.3 %")
+    reason = (f"int tau^2 over 40 s, as the plants received it (effort meters): proposed {ep[0]:.5g}, {ep[1]:.4g}; "
+              f"comparison {ec[0]:.5g}, {ec[1]:.4g} N^2 m^2 s (ratio {ratio[0]:.4f}, {ratio[1]:.4f}; criterion: <= 1.02). "
+              "Both pay for the same gravity and disturbance; the effort is the same within "
+              f"{100 * np.max(np.abs(ratio - 1)):.1f} %")
     return out, verdict, reason
 
 
@@ -649,8 +904,9 @@ CLAIMS = [
           "the adaptation weights converge to a positive constant in a short time, reach a stable state faster than [6], "
           "and are bounded",
           "||W_i|| (max over 40 s and over [150, 200] s of a 200 s run; relative variation over the last quarter; time "
-          "to stay within 10 % of its last-quarter mean)",
-          ("nominal", "long"), check_weights),
+          "to stay within 10 % of its last-quarter mean); the 1 kHz run's ||W_i|| (Fig. 7 of scenarios/paper.toml) "
+          "against these",
+          ("nominal", "long", "digital"), check_weights),
     Claim("C4", "Sec. 4, Fig. 8",
           "the presented method has a smaller approximation error and it converges to near zero within 0.3 s",
           "eps = target - W^T S at 0.3 s and its maximum after 0.3 s, both controllers; the proposed controller's "
@@ -675,12 +931,15 @@ CLAIMS = [
     Claim("C8", "Sec. 4, Fig. 6",
           "within (0, 0.1) s the comparison controller's amplitude is greater than the proposed one's: it needs more "
           "energy in the initial tracking stage",
-          "|tau(0)|, the first time from which |tau| of the comparison exceeds the proposed one's for the rest of "
-          "[0, 0.1] s, peaks over [0.01, 0.1] s, int tau^2 over [0, 0.1] s",
-          ("nominal",), check_initial_torque),
+          "at every exchange (0.2 ms) over [0, 0.1] s: |tau(0)|, the peaks and their times, the times at which the "
+          "larger |tau| changes, peaks over [0.01, 0.1] s; int tau^2 over [0, 0.1] s as the plants received it (effort "
+          "meters); the continuous torque's peak (CVODES reference, fine grid); the 1 kHz run's start-up alternation "
+          "and the multipliers that predict it",
+          ("nominal", "digital", "reference_start"), check_initial_torque),
     Claim("C9", "Sec. 4; contribution (1)",
           "the developed controller improves tracking accuracy without increasing its energy consumption",
-          "control effort int tau^2 over the 40 s of both controllers",
+          "control effort int tau^2 over the 40 s of both controllers, as the plants received it (effort meters: exact "
+          "for the held torque; beside it the trapezoidal rule on the 1 ms output grid)",
           ("nominal",), check_energy),
     Claim("C10", "Sec. 4, Fig. 6",
           "the inputs of both control methods are smooth and without chatter",
@@ -717,8 +976,9 @@ CLAIMS = [
           ("nominal",), check_z2_small),
     Claim("C17", "Sec. 4, Figs. 3-4",
           "after the system reaches a stable state, z11 ~ -9.0e-6 and z12 ~ -1.2e-5",
-          "max |z1| and the mean of z1 over [30, 40] s of the proposed controller",
-          ("nominal",), check_paper_numbers),
+          "max |z1| and the mean of z1 over [30, 40] s of the proposed controller; the same with lc = 0.25 l, 0.75 l "
+          "and l (the paper does not give lc; robofmu's default is l / 2) for the plant and the controllers' model",
+          ("nominal",) + tuple(f"lc_{f:g}" for f in LC_FRACTIONS if f != 0.5), check_paper_numbers),
 ]
 
 

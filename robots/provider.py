@@ -297,6 +297,8 @@ class PaperReport(Report):
             if f"{c}.x.W" in res.final:
                 sig["W_final"] = res.final[f"{c}.x.W"]
             sig["_kind"], sig["_plant"] = kind, info["plant"]
+            sig["tau_held"], sig["_held_reason"] = held_torque(sc, c, info["plant"], mds)
+            sig["_variant"] = variant_text(sc, c)
             out[c] = sig
         return out
 
@@ -309,6 +311,8 @@ class PaperReport(Report):
         ctrls = {}
         for c, sig in signals.items():
             m = summary_metrics(sig, windows=windows) if res.time.size >= 2 else None
+            if m is not None and not sig.get("tau_held"):
+                m["methods"]["why"] = sig.get("_held_reason")
             ctrls[c] = {"kind": sig.get("_kind"), "plant": sig.get("_plant"), "metrics": m}
             if sc.reference:
                 ctrls[c]["reference_metrics"] = _reference(sc, c, sig, windows)
@@ -338,7 +342,7 @@ class PaperReport(Report):
                              f"{fmt(rm.get('peak_abs_tau')):<22}")
         return lines
 
-    def start_figures(self, sc, res, signals: dict, out_dir: str):
+    def start_figures(self, sc, res, signals: dict, out_dir: str):  # the variant: signals' "_variant"
         from .report import start_paper_figures
 
         return start_paper_figures(signals, out_dir) if signals else None
@@ -356,8 +360,9 @@ class PaperReport(Report):
             zu, tu = _unit(z1[0].variable), _unit(tau[0].variable)
             units = {"ss_err": zu, "rms_z1": zu, "peak_tau": tu, "effort": f"({tu})^2.s" if tu else "",
                      "settling_time": "s"}
+            held, _ = held_torque(sc, c, info["plant"], mds)
             loops[c] = {"plant": info["plant"], "trajectory": info.get("trajectory"),
-                        "joints": sum(e.count for e in z1), "units": units}
+                        "joints": sum(e.count for e in z1), "units": units, "tau_held": held}
         return {"loops": loops}
 
     def sweep_columns(self, context: dict) -> list:
@@ -376,6 +381,7 @@ class PaperReport(Report):
             sig = loop_signals(res, c, info["plant"], info.get("trajectory"))
             if sig is None:
                 continue
+            sig["tau_held"] = bool(info.get("tau_held"))
             m = summary_metrics(sig, windows=windows)
             for col, key in METRICS.items():
                 for j, x in enumerate(m.get(key) or []):
@@ -398,6 +404,45 @@ class PaperReport(Report):
                 unit = next(iter(loops.values()))["units"][m]
                 fams.append((m, METRIC_TEXT[m].format(**fmt), unit, m in ("ss_err", "rms_z1"), series))
         return fams
+
+
+def held_torque(sc, controller: str, plant: str, mds: dict) -> tuple:
+    """(True, why) when the recorded torque of `controller` is exactly what `plant` receives: the value each
+    exchange sets and holds over the communication step (Gauss-Seidel, Jacobi), with every exchange recorded
+    (output_interval = step) and no first-order hold of the link.  Then the recorded values give the effort
+    the plant receives exactly (cosim.metrics.held_integral) and their maximum is the peak of its torque.
+    (False, why not) otherwise; the effort is then the trapezoidal rule on the recorded samples."""
+    if sc.ordering == "gauss-seidel-pc":
+        return False, ("gauss-seidel-pc holds the mean of the predictor's and the corrector's torque over each step, "
+                       "and the predictor's is not recorded")
+    if sc.ordering not in ("gauss-seidel", "jacobi"):
+        return False, f"ordering {sc.ordering!r}"
+    if sc.record_every != 1:
+        return False, (f"output_interval = {sc.output_interval:g} s records one exchange in {sc.record_every} (step "
+                       f"{sc.step:g} s); set output_interval = step for the exact effort")
+    if sc.input_derivatives:
+        try:
+            src = int(mds[controller].coSimulation.maxOutputDerivativeOrder or 0) >= 1
+            dst = bool(mds[plant].coSimulation.canInterpolateInputs)
+        except (AttributeError, KeyError, TypeError, ValueError):
+            src = dst = True
+        if src and dst:
+            return False, "input_derivatives: the plant receives the torque with its derivative (first-order hold)"
+    return True, f"{sc.ordering}, every exchange recorded: the plant holds each recorded torque over its step"
+
+
+def variant_text(sc, controller: str) -> str:
+    """What a figure of this loop shows: scenario file, the controller's discretization, ordering and step."""
+    C = sc.instances.get(controller)
+    how = ""
+    if C is not None and C.kind == "builtin":
+        ctrl = (C.build or {}).get("controller") or {}
+        disc = ((ctrl.get(C.model) or {}).get("discretization") if isinstance(ctrl.get(C.model), dict) else None) \
+            or ctrl.get("discretization") or "rk4"
+        how = ("digital controllers, exponential Euler, torque held between samples" if disc == "exponential-euler"
+               else "continuous-time (RK4) controllers")
+    step = f"{sc.step * 1e3:g} ms" if sc.step < 1 else f"{sc.step:g} s"
+    return f"{os.path.basename(sc.path)}: {how + ', ' if how else ''}{sc.ordering} every {step}"
 
 
 def _unit(v) -> str:

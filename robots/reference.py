@@ -108,6 +108,8 @@ class Trajectory:
     stats: dict = field(default_factory=dict)
     complete: bool = True
     message: str = ""
+    effort: np.ndarray | None = None  # (K, n): int_t0^t tau^2 dt at every output time (CVODES quadrature)
+    peak: dict | None = None  # the torque's peak over a window, from a fine pass (simulate_cvodes)
 
 
 def output_grid(t_end: float, dt_out: float) -> np.ndarray:
@@ -153,33 +155,53 @@ class _SigintSeen:
         return False
 
 
+def _tau_rows(cl: ClosedLoop) -> list[int]:
+    """Rows of cl.comp.signals_fn that are the controller's torque (one per joint)."""
+    return [k for k, c in enumerate(cl.comp.columns) if c == "controller.tau" or c.startswith("controller.tau[")]
+
+
 def simulate_cvodes(cl: ClosedLoop, t_end: float = 40.0, dt_out: float = 1e-3, rtol: float = 1e-10,
-                    atol: float = 1e-12, max_steps: int = 10**8, chunk: float = 10.0) -> Trajectory:
+                    atol: float = 1e-12, max_steps: int = 10**8, chunk: float = 10.0, effort: bool = True,
+                    peak_window="auto") -> Trajectory:
     """CVODES (BDF + Newton with dense LU) on the expanded (SX) right-hand side.
 
     The horizon is integrated in pieces of `chunk` seconds (CVODES restarts at each boundary, which
     moves the result by ~1e-10 relative), so that Ctrl-C or a solver failure keeps what was computed:
-    the Trajectory is then marked incomplete."""
+    the Trajectory is then marked incomplete.
+
+    effort: also integrate the control effort int tau^2 dt as a CVODES quadrature (Trajectory.effort, the
+    integral from the start at every output time; exact to the integrator's tolerance, where a
+    trapezoidal rule on the output grid is not: the torque's start transient is faster than 1 ms).  The
+    quadrature takes no part in the error test, so the states are those of a run without it, bit for bit.
+    peak_window: [a, b] over which the torque's peak is located on a fine grid (Trajectory.peak, see
+    peak_pass); "auto": the paper's peak window metric_windows(0, t_end)["peak"]; None: none."""
     grid = output_grid(t_end, dt_out)
     nX = cl.plant.nx + cl.controller.nx
     t = ca.SX.sym("t")
     X = ca.SX.sym("X", nX)
     P = ca.SX.sym("P", cl.P.size)
     rhs = cl.rhs.expand()(t, X, P)
+    dae = {"x": X, "t": t, "p": P, "ode": rhs}
+    rows_tau = _tau_rows(cl)
+    if effort and rows_tau:
+        Y = cl.comp.signals_fn.expand()(t, X, P)
+        dae["quad"] = ca.vertcat(*[Y[k] ** 2 for k in rows_tau])
     opts = {"reltol": rtol, "abstol": atol, "max_num_steps": max_steps, "linear_solver": "lapacklu"}
     per = max(1, int(round(chunk / dt_out)))
     x0 = cl.x0()
     rows, stats, done, message, complete = [x0[None, :]], {}, 0, "", True
+    qrows = [np.zeros((1, len(rows_tau)))]
     x = x0
     sigint = _SigintSeen()
     try:
         with sigint:
             while done < grid.size - 1:
                 stop = min(grid.size - 1, done + per)
-                integ = ca.integrator("reference", "cvodes", {"x": X, "t": t, "p": P, "ode": rhs}, float(grid[done]),
-                                      grid[done + 1: stop + 1], opts)
+                integ = ca.integrator("reference", "cvodes", dae, float(grid[done]), grid[done + 1: stop + 1], opts)
                 res = integ(x0=x, p=cl.P)
                 xs = np.asarray(res["xf"]).T
+                if "quad" in dae:  # the quadrature restarts at 0 with each piece
+                    qrows.append(np.asarray(res["qf"]).T.reshape(xs.shape[0], -1) + qrows[-1][-1])
                 rows.append(xs)
                 x = xs[-1]
                 for k, v in integ.stats().items():
@@ -198,7 +220,82 @@ def simulate_cvodes(cl: ClosedLoop, t_end: float = 40.0, dt_out: float = 1e-3, r
         else:
             raise
     Xs = np.vstack(rows)
-    return Trajectory(grid[: Xs.shape[0]], Xs, f"cvodes(rtol={rtol:g}, atol={atol:g})", stats, complete, message)
+    tr = Trajectory(grid[: Xs.shape[0]], Xs, f"cvodes(rtol={rtol:g}, atol={atol:g})", stats, complete, message)
+    if "quad" in dae:
+        tr.effort = np.vstack(qrows)[: Xs.shape[0]]
+    if isinstance(peak_window, str) and peak_window == "auto":
+        peak_window = metric_windows(0.0, t_end)["peak"]
+    if peak_window is not None and rows_tau and not message.startswith("interrupted"):
+        try:
+            tr.peak = peak_pass(cl, tr, peak_window, dae, opts)
+        except RuntimeError:  # CVODES failed on the fine pass: the trajectory itself is still good
+            tr.peak = None
+    return tr
+
+
+def peak_pass(cl: ClosedLoop, tr: Trajectory, window, dae: dict, opts: dict, points: int = 1000,
+              refine: int = 200) -> dict | None:
+    """The peak of |tau| per joint over window [a, b] (a on the output grid of tr, b reached by it), located
+    in two passes: CVODES again from tr's state at a with `points` intervals over the window (100 us for the
+    paper's 0.1 s), then, around each joint's largest sample, classic RK4 from the CVODES state before it
+    with `refine` steps over the two intervals beside it (1 us; RK4's error at that step is ~1e-12 relative
+    on this loop) and the vertex of the parabola through the largest of those samples and its neighbours.
+    The output grid alone misses a peak between its samples (the comparison controller's 89.7 N m at
+    0.23 ms, which a 1 ms grid reports as its t = 0 value 89.4 N m).  None if tr does not reach b."""
+    a, b = float(window[0]), float(window[1])
+    if not (b > a) or tr.t[-1] < b - 1e-9 * max(1.0, b):
+        return None
+    k0 = int(np.argmin(np.abs(tr.t - a)))
+    if abs(tr.t[k0] - a) > 1e-9 * max(1.0, abs(a)):
+        return None
+    rows = _tau_rows(cl)
+    tf = np.linspace(a, b, points + 1)
+    integ = ca.integrator("reference_peak", "cvodes", {k: v for k, v in dae.items() if k != "quad"}, a, tf[1:], opts)
+    Xf = np.vstack([tr.X[k0][None, :], np.asarray(integ(x0=tr.X[k0], p=cl.P)["xf"]).T])
+    tau = np.abs(_map_signals(cl, tf, Xf)[0][:, rows])
+    d = tf[1] - tf[0]
+    step = _rk4_sx(dae, 2 * d / refine)
+    peaks, times = [], []
+    for j in range(len(rows)):
+        k = int(np.argmax(tau[:, j]))
+        lo = max(k - 1, 0)
+        tt = tf[lo] + np.arange(refine + 1) * (2 * d / refine)
+        Xr = [Xf[lo]]
+        for i in range(refine):
+            Xr.append(np.asarray(step(tt[i], Xr[-1], cl.P)).ravel())
+        Xr = np.array(Xr)
+        keep = tt <= b + 1e-12
+        tt, Xr = tt[keep], Xr[keep]
+        y = np.abs(_map_signals(cl, tt, Xr)[0][:, rows[j]])
+        i = int(np.argmax(y))
+        v, at = float(y[i]), float(tt[i])
+        if 0 < i < y.size - 1:  # the vertex of the parabola through the three samples (exact for a quadratic peak)
+            den = y[i - 1] - 2 * y[i] + y[i + 1]
+            if den < 0:
+                u = 0.5 * (y[i - 1] - y[i + 1]) / den
+                v, at = float(y[i] - 0.25 * (y[i - 1] - y[i + 1]) * u), float(tt[i] + u * (tt[1] - tt[0]))
+        if tau[k, j] > v:  # not expected: the coarse sample itself
+            v, at = float(tau[k, j]), float(tf[k])
+        peaks.append(v)
+        times.append(at)
+    return {"window": [a, b], "abs_tau": peaks, "time": times, "grid_step": float(d), "refined_step": float(2 * d / refine)}
+
+
+def _rk4_sx(dae: dict, h: float) -> ca.Function:
+    """(t, X, P) -> X after one classic RK4 step of size h on the expanded (SX) right-hand side."""
+    t, X, P = dae["t"], dae["x"], dae["p"]
+    f = ca.Function("f", [t, X, P], [dae["ode"]])
+    k1 = f(t, X, P)
+    k2 = f(t + h / 2, X + h / 2 * k1, P)
+    k3 = f(t + h / 2, X + h / 2 * k2, P)
+    k4 = f(t + h, X + h * k3, P)
+    return ca.Function("rk4_step", [t, X, P], [X + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)])
+
+
+def _map_signals(cl: ClosedLoop, t, X):
+    from ..codegen.compose import map_eval
+
+    return map_eval(cl.comp.signals_fn, np.asarray(t, dtype=float)[:, None], X, cl.P)
 
 
 def rk4_closed_loop(cl: ClosedLoop, h: float, steps_per_call: int, jit: bool = True) -> ca.Function:
@@ -244,6 +341,12 @@ def closed_loop_signals(cl: ClosedLoop, traj: Trajectory) -> dict[str, np.ndarra
     omega_hat, tau_f, tau_bias, omega, eps (where they exist)."""
     cols = cl.comp.signals(traj.t, traj.X, cl.P)
     sig: dict[str, np.ndarray] = {"time": traj.t}
+    # what summary_metrics takes beyond the samples: the exact effort and the located peak (simulate_cvodes)
+    if traj.effort is not None and traj.effort.shape[0] == traj.t.size:
+        sig["effort_cum"] = traj.effort
+    if traj.peak is not None:
+        sig["peak_tau"] = traj.peak
+    sig["_variant"] = f"monolithic closed loop, {traj.method}"
 
     def group(inst, var):
         keys = [c for c in cols if c == f"{inst}.{var}" or c.startswith(f"{inst}.{var}[")]
@@ -297,11 +400,6 @@ def network_target(fns, pa, kind: str, sig: dict, mass_scale: float = 1.0) -> np
     return map_eval(f, q, qd, a, ad)[0]
 
 
-def _window(t, a, t0, t1):
-    sel = (t >= t0 - 1e-12) & (t <= t1 + 1e-12)
-    return a[sel]
-
-
 def metric_windows(t0: float, t1: float) -> dict:
     """The paper's metric windows scaled to a horizon [t0, t1]: steady state = the last quarter
     ([30, 40] s for the paper's 40 s), RMS = the second half ([20, 40] s), peak torque = the first
@@ -310,32 +408,100 @@ def metric_windows(t0: float, t1: float) -> dict:
     return {"steady_state": [t0 + 0.75 * T, t1], "rms": [t0 + 0.5 * T, t1], "peak": [t0, t0 + min(0.1, T)]}
 
 
+# How summary_metrics obtained the effort and the peak (summary "methods")
+EFFORT_METHODS = {
+    "quadrature": "integral of tau^2 integrated with the states (CVODES quadrature): exact to the tolerance",
+    "meter": "integrated inside the run by an effort meter that receives the torque the plant receives: exact",
+    "held": "the recorded torque is the value each exchange holds over its step: the sum of tau_k^2 h, exact",
+    "trapezoid": "trapezoidal rule on the recorded samples: approximate",
+}
+PEAK_METHODS = {
+    "fine grid": "located on a fine grid (10 us over the paper's 0.1 s window) and refined: the continuous torque's peak",
+    "held": "the largest recorded held value: the exact peak of the torque the plant receives",
+    "samples": "the largest recorded sample: what the output grid shows, the peak between samples is not known",
+}
+
+
+def effort_over(sig: dict, window=None):
+    """int tau^2 dt per joint over window [a, b] (default: the whole span) and how it was obtained (a key of
+    EFFORT_METHODS): an integral recorded at the output times (sig["effort_cum"]: the reference's quadrature, or
+    an effort meter's, sig["effort_cum_method"] = "meter"; exact at the output times, interpolated between); a
+    co-simulation's held torque (sig["tau_held"]: every exchange recorded, the plant receives each recorded
+    value over its step; cosim.metrics.held_integral, exact); else the trapezoidal rule on the samples."""
+    from ..cosim.metrics import held_integral, one_metric
+
+    t, tau = sig["time"], sig["tau"]
+    a, b = (float(t[0]), float(t[-1])) if window is None else (float(window[0]), float(window[1]))
+    if t.size < 2 or t[-1] < b - 1e-9 * max(1.0, abs(b)):
+        return None, None
+    cum = sig.get("effort_cum")
+    if cum is not None:
+        return [float(np.interp(b, t, cum[:, j]) - np.interp(a, t, cum[:, j])) for j in range(cum.shape[1])], \
+            sig.get("effort_cum_method", "quadrature")
+    if sig.get("tau_held"):
+        return held_integral(t, tau, [a, b], square=True), "held"
+    spec = {"stat": "integral_square", "window": [a, b]}
+    return [one_metric(spec, t, tau[:, j]) for j in range(tau.shape[1])], "trapezoid"
+
+
+def peak_over(sig: dict, window):
+    """max |tau| per joint over window, its time, and how it was obtained (a key of PEAK_METHODS): the
+    reference's fine pass (sig["peak_tau"] over the same window); else the recorded samples, which for a
+    held torque (sig["tau_held"]) are the exact values the plant receives."""
+    from ..cosim.metrics import one_metric
+
+    pk = sig.get("peak_tau")
+    if pk and np.allclose(pk["window"], window, rtol=0, atol=1e-12):
+        return list(pk["abs_tau"]), list(pk["time"]), "fine grid"
+    t, tau = sig["time"], sig["tau"]
+    spec = {"stat": "max_abs", "window": list(window)}
+    vals = [one_metric(spec, t, tau[:, j]) for j in range(tau.shape[1])]
+    if any(v is None for v in vals):
+        return None, None, None
+    sel = (t >= window[0] - 1e-12) & (t <= window[1] + 1e-12)
+    times = [float(t[sel][int(np.argmax(np.abs(tau[sel, j])))]) for j in range(tau.shape[1])]
+    return vals, times, ("held" if sig.get("tau_held") else "samples")
+
+
 def summary_metrics(sig: dict, settle_tol: float = 1e-4, windows: dict | None = None) -> dict:
     """Steady-state error, RMS error, peak torque, control effort, observer error, settling time.
 
     windows: from metric_windows(t0, t_end) of the run's own horizon (default: of the signal's time
-    span); a metric whose window the signal does not reach is None."""
+    span); a metric whose window the signal does not reach is None.  The windowed maxima and the settling
+    time are cosim.metrics.one_metric's (the [metrics] table's max_abs and settling_time); rms_z1 is the
+    RMS of the samples in its window.  The effort and the peak are effort_over and peak_over ("methods"
+    says how each was obtained)."""
+    from ..cosim.metrics import one_metric
+
     t = sig["time"]
     z1 = sig["z1"]
     n = z1.shape[1]
     end = float(t[-1])
     w = windows or metric_windows(float(t[0]), end)
 
-    def over(key, a, f):
+    def per_joint(stat, key, a, **extra):
+        vals = [one_metric({"stat": stat, "window": w[key] if key else None, **extra}, t, a[:, j]) for j in range(n)]
+        return None if any(v is None for v in vals) and stat != "settling_time" else vals
+
+    def rms(a, key):
         lo, hi = w[key]
         if end < hi - 1e-9 * max(1.0, abs(hi)):
             return None
-        return f(_window(t, a, lo, hi)).tolist()
+        sel = (t >= lo - 1e-12) & (t <= hi + 1e-12)
+        return np.sqrt(np.mean(a[sel] ** 2, axis=0)).tolist()
 
-    tau = sig["tau"]
+    peak, peak_t, peak_how = peak_over(sig, w["peak"])
+    effort, effort_how = effort_over(sig)
     out = {
         "t_end": end,
         "windows": w,
-        "max_abs_z1_ss": over("steady_state", z1, lambda a: np.max(np.abs(a), axis=0)),
-        "rms_z1": over("rms", z1, lambda a: np.sqrt(np.mean(a ** 2, axis=0))),
-        "peak_abs_tau": over("peak", tau, lambda a: np.max(np.abs(a), axis=0)),
-        "effort_tau2": np.trapezoid(tau ** 2, t, axis=0).tolist() if t.size > 1 else None,
+        "max_abs_z1_ss": per_joint("max_abs", "steady_state", z1),
+        "rms_z1": rms(z1, "rms"),
+        "peak_abs_tau": peak,
+        "effort_tau2": effort,
         "final_z1": z1[-1].tolist(),
+        "peak_time_tau": peak_t,
+        "methods": {"peak_abs_tau": peak_how, "effort_tau2": effort_how},
     }
     if "omega_hat" in sig and "omega" in sig:
         obs = {}
@@ -344,16 +510,7 @@ def summary_metrics(sig: dict, settle_tol: float = 1e-4, windows: dict | None = 
                 k = int(np.argmin(np.abs(t - tt)))
                 obs[f"{tt:g}"] = np.abs(sig["omega"][k] - sig["omega_hat"][k]).tolist()
         out["observer_error_abs"] = obs
-    settle = []
-    for j in range(n):
-        above = np.nonzero(np.abs(z1[:, j]) >= settle_tol)[0]
-        if above.size == 0:
-            settle.append(float(t[0]))
-        elif above[-1] == t.size - 1:
-            settle.append(None)  # never stays below the tolerance
-        else:
-            settle.append(float(t[above[-1] + 1]))
-    out["settling_time_1e-4"] = settle
+    out["settling_time_1e-4"] = per_joint("settling_time", None, z1, tolerance=settle_tol, target=0.0)
     return out
 
 

@@ -61,10 +61,13 @@ def paper_figures(runs: dict, out_dir: str | None, jobs: int = 2, want=None) -> 
     want = want or (lambda num: True)
 
     def _save(fig, name):
+        if variant:
+            fig.text(0.005, 0.005, variant, ha="left", va="bottom", fontsize=6, color="0.35")
         return fig if out_dir is None else save_figure(fig, os.path.join(out_dir, name))
 
     first = next(iter(runs.values()))
     n = first["q"].shape[1]
+    variant = variant_label(runs)
     paths = []
     num = 3
     # Figures 3, 4: tracking of joint j and its error
@@ -109,20 +112,44 @@ def paper_figures(runs: dict, out_dir: str | None, jobs: int = 2, want=None) -> 
     if want(num):
         fig, axs = _subplots(n, 2, figsize=(10, 2.8 * n), gridspec_kw={"width_ratios": [3, 1]})
         axs = np.atleast_2d(axs)
+        zooms = {}
         for j in range(n):
+            notes = []
             for i, (lab, s) in enumerate(runs.items()):
                 c, ls = _style(lab, i)
                 _plot(axs[j, 0], s["time"], s["tau"][:, j], color=c, ls=ls, lw=1, label=lab)
-                early = s["time"] <= 0.1 + 1e-12
-                axs[j, 1].plot(s["time"][early], s["tau"][early, j], color=c, ls=ls, lw=1)
+                early = s["time"] <= s["time"][0] + 0.1 + 1e-12
+                # a held torque (what the plant receives between exchanges) is drawn as the steps it is
+                axs[j, 1].plot(s["time"][early], s["tau"][early, j], color=c, ls=ls, lw=1,
+                               drawstyle="steps-post" if s.get("tau_held") else "default")
+                alt = alternation(s["time"][early], s["tau"][early, j])
+                if alt is not None:
+                    notes.append(f"{lab}: alternates, x{alt['ratio']:.2f} per sample")
+                    zoom = zooms.get(j)
+                    if zoom is None:  # the first samples enlarged, where the alternation is
+                        zoom = zooms[j] = axs[j, 1].inset_axes([0.42, 0.08, 0.55, 0.5])
+                        zoom.tick_params(labelsize=5)
+                        zoom.set_title(f"first {alt['samples'] + 3} samples", fontsize=5, pad=1)
+                    m = alt["samples"] + 4
+                    zoom.plot(s["time"][:m] * 1e3, s["tau"][:m, j], color=c, ls=ls, lw=0.8, drawstyle="steps-post")
+                    zoom.set_xlabel("ms", fontsize=5, labelpad=0)
             axs[j, 0].set_ylabel(f"$\\tau_{j + 1}$ [N m]")
             late = [s["tau"][s["time"] > 0.5, j] for s in runs.values()]
             if any(v.size for v in late):
                 axs[j, 0].set_ylim(*_robust_limits(np.concatenate(late)))
             _legend(axs[j, 0], loc="upper right", fontsize=8)
-            axs[j, 1].set_title("first 0.1 s (the paper's inset)", fontsize=8)
+            axs[j, 1].set_title("first 0.1 s (the paper's inset)" + "".join("\n" + x for x in notes), fontsize=7)
             axs[j, 1].set_ylabel("[N m]", fontsize=8)
-        axs[0, 0].set_title(f"Fig. {num}: joint torques (left: axis scaled to t > 0.5 s; right: the start)")
+        alternating = [j + 1 for j in range(n) for s in runs.values()
+                       if alternation(s["time"][s["time"] <= s["time"][0] + 0.1 + 1e-12],
+                                      s["tau"][s["time"] <= s["time"][0] + 0.1 + 1e-12, j]) is not None]
+        caption = ""
+        if alternating:
+            js = sorted(set(alternating))
+            caption = (f"\n{'joints' if len(js) > 1 else 'joint'} {', '.join(str(j) for j in js)}: the held torque "
+                       "alternates at the start (sampled velocity loop, multiplier 1 - h a < 0; docs/model.md)")
+        axs[0, 0].set_title(f"Fig. {num}: joint torques (left: axis scaled to t > 0.5 s; right: the start)"
+                            + caption, fontsize=9 if caption else None)
         axs[-1, 0].set_xlabel("time [s]")
         axs[-1, 1].set_xlabel("time [s]")
         paths.append(_save(fig, f"fig{num:02d}_control_inputs.png"))
@@ -162,7 +189,8 @@ def paper_figures(runs: dict, out_dir: str | None, jobs: int = 2, want=None) -> 
         _legend(a1, fontsize=7, loc="lower right")
         a1.set_title(f"Fig. {num}: adaptation weights: norms per joint (top) and "
                      + ("the 6 largest weights" if shown == "time" else "the weights at the end of the run" if shown
-                        else "the weights (not recorded)") + " (bottom)", fontsize=10)
+                        else "the weights (not recorded)") + " (bottom)" + (f"\n{variant}" if variant else ""),
+                     fontsize=10 if not variant else 9)
         if shown == "time":
             a2.set_ylabel("$\\hat W_{kj}$ [N m]")
             a2.set_xlabel("time [s]")
@@ -226,6 +254,40 @@ def paper_figures(runs: dict, out_dir: str | None, jobs: int = 2, want=None) -> 
         paths.append(_save(fig, f"fig{num:02d}_observer_joint{j + 1}.png"))
         num += 1
     return paths
+
+
+def variant_label(runs: dict) -> str:
+    """What the figures show: the signal dicts' "_variant" (the scenario, its controllers' discretization,
+    ordering and step; or the monolithic reference's method), distinct ones joined."""
+    seen = []
+    for lab, s in runs.items():
+        v = s.get("_variant")
+        if v and v not in seen:
+            seen.append(v)
+    return "; ".join(seen)
+
+
+def alternation(t, x, samples: int = 24, floor: float = 0.01):
+    """A start-up alternation of a sampled signal, or None: its deviation from the mean of its neighbours,
+    d_k = x_k - (x_(k-1) + x_(k+1)) / 2 over the first `samples` samples, changes sign from each sample to the
+    next at least 4 times in a row (while |d_k| is above `floor` x its largest value).  Returns
+    {"ratio": the median of d_(k+1) / d_k over that run (the per-sample multiplier of the alternating mode),
+    "samples": how many samples it lasts}.  A smooth signal's d_k is its curvature and keeps its sign."""
+    x = np.asarray(x, dtype=float)[: samples + 2]
+    if x.size < 7 or not np.all(np.isfinite(x)):
+        return None
+    d = x[1:-1] - 0.5 * (x[:-2] + x[2:])
+    big = np.abs(d) > floor * np.max(np.abs(d)) if np.max(np.abs(d)) > 0 else np.zeros(d.size, bool)
+    flips = (d[1:] * d[:-1] < 0) & big[1:] & big[:-1]
+    best, cur, end = 0, 0, 0
+    for k, f in enumerate(flips):
+        cur = cur + 1 if f else 0
+        if cur > best:
+            best, end = cur, k + 1
+    if best < 4:
+        return None
+    r = d[end - best + 1: end + 1] / d[end - best: end]
+    return {"ratio": float(np.median(r)), "samples": int(best + 1)}
 
 
 def start_paper_figures(runs: dict, out_dir: str, jobs: int = 2):

@@ -318,3 +318,102 @@ def test_an_ablated_variant_through_fmus_matches_the_monolithic_reference(ablate
     assert np.allclose(np.max(np.abs(cosim["z1"][late]), 0), np.max(np.abs(ref["z1"][late]), 0), rtol=1e-3)
     # without the observer the network does learn: its output is a sizeable part of C alpha + G
     assert np.all(np.max(np.abs(ref["nn"][late]), 0) > 0.1 * np.max(np.abs(ref["nn_target"][late]), 0))
+
+
+# ---------------------------------------------------------------------------------------------
+# the effort and the peaks of the torque the plants receive (issue 20)
+
+SOURCE = '''
+import casadi as ca
+from robofmu.codegen.model import Model
+
+
+def src():
+    m = Model("src", "two sinusoids of time, no state")
+    m.output("u", ca.vertcat(3 * ca.sin(2 * m.time), 1 + ca.cos(5 * m.time)))
+    return m
+'''
+
+
+def test_the_effort_meter_integrates_the_input_the_master_holds(tmp_path):
+    """An effort meter fed by a source u(t) = [3 sin 2t, 1 + cos 5t], h = 0.05 s: Gauss-Seidel and Jacobi hold
+    u(t_k) over each step, so E(T) = sum u(t_k)^2 h; gauss-seidel-pc holds the mean of the predictor's and the
+    corrector's value, which for a source without state are u(t_k) and u(t_k+1): E(T) = sum ((u_k + u_k+1)/2)^2 h.
+    Both closed forms differ from the trapezoidal rule of u^2 by 0.3-4 % at this step (checked, so the test can
+    tell them apart).  About 2 s (two small FMUs)."""
+    from robofmu.cosim.metrics import held_integral
+    from robofmu.cosim.run import prepare, simulate
+    from robofmu.cosim.scenario import scenario_from_dict
+
+    (tmp_path / "src.py").write_text(SOURCE)
+    h, T = 0.05, 2.0
+    t = np.arange(round(T / h) + 1) * h
+    u = np.column_stack([3 * np.sin(2 * t), 1 + np.cos(5 * t)])
+    held = np.sum(u[:-1] ** 2, axis=0) * h
+    mean = np.sum((0.5 * (u[:-1] + u[1:])) ** 2, axis=0) * h
+    trap = np.trapezoid(u ** 2, t, axis=0)
+    assert np.all(np.abs(held / trap - 1) > 0.01) and np.all(np.abs(mean / trap - 1) > 0.003)
+    for ordering, want in (("gauss-seidel", held), ("jacobi", held), ("gauss-seidel-pc", mean)):
+        d = {"scenario": {"stop_time": T, "step": h, "ordering": ordering, "output_interval": h,
+                          "connections": ["src.u -> meter.tau"]},
+             "instances": {"src": {"model": f"{tmp_path / 'src.py'}:src"}, "meter": {"model": f"{C.__file__}:effort_meter"}}}
+        sc, fmus, _ = prepare(scenario_from_dict(d, str(tmp_path / "meter.toml")), str(tmp_path / "cache"))
+        res = simulate(sc, fmus, progress=False, quiet=True, isolate=False)
+        assert np.allclose(res.time, t, rtol=0, atol=1e-12)
+        E = res.get("meter", "effort")
+        np.testing.assert_allclose(E[-1], want, rtol=1e-13, err_msg=ordering)
+        if ordering != "gauss-seidel-pc":  # the recorded values are the held ones: held_integral gives the same
+            np.testing.assert_allclose(held_integral(res.time, res.get("src", "u"), square=True), want, rtol=1e-13)
+            np.testing.assert_allclose(held_integral(res.time, res.get("src", "u"), [0.5, 1.2], square=True),
+                                       E[24] - E[10], rtol=1e-12)
+
+
+def test_a_claims_run_keeps_every_exchange_beside_the_rows_of_a_plain_run():
+    """run_graph(exchanges=True) records every 0.2 ms exchange of the continuous variant and hands the claims the
+    1 ms rows, which must be those of a run that records only them, bit for bit; the effort meters' integral is
+    the effort the metrics use.  On the 1 kHz graph (Gauss-Seidel, every exchange recorded) the paper report
+    takes the held values instead, and the meter must agree with them.  About 3 s with the session's FMUs."""
+    from robofmu.cosim.metrics import held_integral
+
+    a = C.run_graph(C.paper_graph(stop_time=0.02, meters=True), exchanges=True)
+    b = C.run_graph(C.paper_graph(stop_time=0.02))
+    for c in ("proposed", "comparison"):
+        arrays = [k for k, v in b[c].items() if isinstance(v, np.ndarray) and v.shape[:1] == b[c]["time"].shape]
+        assert {"time", "q", "tau", "z1"} <= set(arrays)
+        for k in arrays:
+            assert np.array_equal(a[c][k], b[c][k]), (c, k)
+        ex = a[c]["exchanges"]
+        assert ex["time"].size == 101 and np.array_equal(ex["tau"][::5], b[c]["tau"])
+        assert a[c]["metrics"]["methods"]["effort_tau2"] == "meter"
+        assert b[c]["metrics"]["methods"]["effort_tau2"] == "trapezoid"
+        e_pc = a[c]["metrics"]["effort_tau2"]  # the pc mean is neither rule on the recorded values
+        assert not np.allclose(e_pc, held_integral(ex["time"], ex["tau"], square=True), rtol=1e-4)
+    d = C.run_graph(C.paper_graph(scenario=C.DIGITAL_SCENARIO, stop_time=0.02, meters=True, loops=("proposed",)))
+    dp = C.run_graph(C.paper_graph(scenario=C.DIGITAL_SCENARIO, stop_time=0.02, loops=("proposed",)))
+    sig, plain = d["proposed"], dp["proposed"]
+    assert plain["tau_held"] and plain["metrics"]["methods"] == {"peak_abs_tau": "held", "effort_tau2": "held"}
+    np.testing.assert_allclose(sig["metrics"]["effort_tau2"], plain["metrics"]["effort_tau2"], rtol=1e-13)
+    np.testing.assert_allclose(plain["metrics"]["effort_tau2"],
+                               np.sum(plain["tau"][:-1] ** 2, axis=0) * 1e-3, rtol=1e-13)
+
+
+def test_the_start_up_alternation_is_the_sampled_velocity_loop():
+    """The step map of the paper loop over one 1 ms Gauss-Seidel exchange, linearized from the Blocks at the
+    start state, has one negative eigenvalue, and it is 1 - h a within 1.5 %, a the fastest rate of the
+    velocity-error loop (K2 + M(q0)(K1 + Ks)) M(q0)^-1 written out here from the closed-form M; the
+    observer's multipliers 1 - h eig(diag(L0) M^-1) are positive and are in the map too.  The RK4 controllers
+    give the same eigenvalue at 1 ms (the hold, not the controller's discretization, makes it) and none
+    below 0 at 0.2 ms."""
+    from robofmu.robots.config import BuildConfig
+
+    plant = BuildConfig().make_block("plant")
+    M = _M(plant.p0()[plant.pslices()["q0"]])
+    a = np.max(np.linalg.eigvals((K2 * np.eye(2) + (K1 + KS) * M) @ np.linalg.inv(M)).real)
+    obs = np.linalg.eigvals(np.diag(L0) @ np.linalg.inv(M)).real
+    for disc in ("exponential-euler", "rk4"):
+        ev = C.sampled_loop_multipliers(1e-3, disc).real
+        neg = ev[ev < 0]
+        assert neg.size == 1 and neg[0] == pytest.approx(1 - 1e-3 * a, rel=0.015), (disc, ev)
+        for m in 1 - 1e-3 * obs:
+            assert np.min(np.abs(ev - m)) < 0.01 * abs(m) + 2e-3, (disc, m, ev)
+    assert np.all(C.sampled_loop_multipliers(2e-4, "rk4").real > 0)

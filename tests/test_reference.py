@@ -129,3 +129,74 @@ def test_cli_reference_writes_results_summary_and_figures(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "robofmu.cli", "reference", "--controller", "pid", "--out", str(out)],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode != 0 and "pid" in bad.stderr
+
+
+def test_held_integral_of_a_piecewise_constant_signal_is_exact():
+    """x held at x_k over [t_k, t_k+1) on an uneven grid: the integral over a window whose ends fall inside hold
+    intervals, written out interval by interval here; the trapezoidal rule, exact for a signal linear between
+    the rows, is not this."""
+    from robofmu.cosim.metrics import held_integral
+
+    t = np.array([0.0, 0.3, 0.5, 1.2, 2.0, 2.25])
+    x = np.column_stack([[2.0, -1.0, 4.0, 0.5, 3.0, 99.0], [1.0, 1.0, 1.0, 1.0, 1.0, 1.0]])
+    # [0.1, 1.5]: 0.2 of x0, 0.2 of x1, 0.7 of x2, 0.3 of x3 (the last row holds over nothing)
+    want = 0.2 * x[0] + 0.2 * x[1] + 0.7 * x[2] + 0.3 * x[3]
+    assert held_integral(t, x, [0.1, 1.5]) == pytest.approx(want.tolist(), rel=1e-14)
+    want2 = 0.2 * x[0] ** 2 + 0.2 * x[1] ** 2 + 0.7 * x[2] ** 2 + 0.3 * x[3] ** 2
+    assert held_integral(t, x, [0.1, 1.5], square=True) == pytest.approx(want2.tolist(), rel=1e-14)
+    whole = float(np.sum(x[:-1, 0] ** 2 * np.diff(t)))
+    assert held_integral(t, x[:, 0], square=True) == pytest.approx(whole, rel=1e-14)
+    assert abs(np.trapezoid(x[:, 0] ** 2, t) - whole) > 1.0
+    assert held_integral(t, x[:, 0], [0.0, 3.0]) is None and held_integral(t[:1], x[:1, 0]) is None
+
+
+@pytest.fixture(scope="module")
+def start_transient(cfg):
+    """The comparison loop over its first 20 ms (the peak window of so short a run: all of it), CVODES with the
+    effort quadrature and the peak pass, and again on a 10 us output grid without them (an independent
+    evaluation of the torque)."""
+    cl = closed_loop(cfg.plant_block(), cfg.controller_block("comparison"))
+    tr = simulate_cvodes(cl, 0.02, 1e-3)
+    fine = simulate_cvodes(cl, 0.02, 1e-5, effort=False, peak_window=None)
+    return cl, tr, fine
+
+
+def test_the_reference_effort_is_the_integral_of_the_continuous_torque(start_transient):
+    """The quadrature against Simpson's rule on the 10 us run (error ~1e-9 relative here); the trapezoidal rule
+    on the 1 ms grid, which earlier releases reported, is 10 % high on joint 2 (the start transient is faster
+    than 1 ms).  The quadrature takes no part in CVODES's error test: the states are those of the run without
+    it, bit for bit."""
+    from scipy.integrate import simpson
+
+    cl, tr, fine = start_transient
+    plain = simulate_cvodes(cl, 0.02, 1e-3, effort=False, peak_window=None)
+    assert np.array_equal(tr.X, plain.X) and plain.effort is None and plain.peak is None
+    sig = closed_loop_signals(cl, tr)
+    tau_f = closed_loop_signals(cl, fine)["tau"]
+    exact = simpson(tau_f ** 2, x=fine.t, axis=0)
+    m = summary_metrics(sig)
+    assert m["methods"]["effort_tau2"] == "quadrature"
+    np.testing.assert_allclose(m["effort_tau2"], exact, rtol=1e-6)
+    np.testing.assert_allclose(sig["effort_cum"][10], simpson(tau_f[:1001] ** 2, x=fine.t[:1001], axis=0), rtol=1e-6)
+    trap = np.trapezoid(sig["tau"] ** 2, sig["time"], axis=0)
+    assert trap[1] / exact[1] - 1 > 0.05
+
+
+def test_the_reference_peak_is_where_the_torque_peaks(start_transient):
+    """The comparison controller's joint-1 torque peaks between the 1 ms samples (89.7 N m at 0.23 ms; the grid
+    shows its t = 0 value 89.4 N m): summary_metrics reports the peak pass's value, which must match the
+    largest |tau| of the independent 10 us run to 1e-5 relative (the parabola through its samples to 1e-7)
+    and its time to 10 us; joint 2 peaks at t = 0 exactly."""
+    cl, tr, fine = start_transient
+    m = summary_metrics(closed_loop_signals(cl, tr))
+    tau_f = np.abs(closed_loop_signals(cl, fine)["tau"])
+    k = int(np.argmax(tau_f[:, 0]))
+    assert m["methods"]["peak_abs_tau"] == "fine grid"
+    assert m["peak_abs_tau"][0] == pytest.approx(tau_f[k, 0], rel=1e-5) and m["peak_abs_tau"][0] >= tau_f[k, 0]
+    y0, y1, y2 = tau_f[k - 1: k + 2, 0]
+    vertex = y1 + (y0 - y2) ** 2 / (8 * (2 * y1 - y0 - y2))
+    assert m["peak_abs_tau"][0] == pytest.approx(vertex, rel=1e-7)
+    assert m["peak_time_tau"][0] == pytest.approx(fine.t[k], abs=1e-5) and 2e-4 < m["peak_time_tau"][0] < 2.6e-4
+    grid = np.max(np.abs(closed_loop_signals(cl, tr)["tau"]), axis=0)
+    assert m["peak_abs_tau"][0] - grid[0] > 0.3
+    assert m["peak_abs_tau"][1] == pytest.approx(grid[1], rel=1e-12) and m["peak_time_tau"][1] == 0.0

@@ -8,6 +8,7 @@ import json
 import os
 import time
 
+import numpy as np
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -120,3 +121,74 @@ def test_no_plots_draws_nothing_and_lists_no_figure(tmp_path):
     s = json.loads((tmp_path / "pid" / "summary.json").read_text())
     assert r.complete and s["status"] == "complete" and s["figures"] == []
     assert not [f for f in os.listdir(tmp_path / "pid") if f.endswith(".png")]
+
+
+def _synthetic_loop(t, tau, held, variant):
+    n = tau.shape[1]
+    z = np.zeros((t.size, n))
+    return {"time": t, "q": z, "qd": z, "z1": z + 1e-6, "tau": tau, "W_norm": np.full((t.size, n), 1e-3),
+            "tau_held": held, "_variant": variant}
+
+
+def test_alternation_finds_the_start_up_mode_and_not_a_smooth_start():
+    """x_k = smooth_k + c mu^k with mu = -0.6 (a sampled loop's alternating mode on a decaying start): the
+    ratio of its alternating part is mu; a smooth decay, or one alternating for fewer than 5 samples, is none."""
+    from robofmu.robots.report import alternation
+
+    t = np.arange(0, 0.1, 1e-3)
+    smooth = -60.0 * np.exp(-t / 0.02) + 5 * t  # its curvature is small against the alternation
+    x = smooth + 30.0 * (-0.6) ** np.arange(t.size)
+    a = alternation(t, x)
+    assert a is not None and a["ratio"] == pytest.approx(-0.6, abs=0.01) and a["samples"] >= 6
+    assert alternation(t, smooth) is None
+    short = smooth + np.where(np.arange(t.size) < 3, 30.0 * (-1.0) ** np.arange(t.size), 0.0)
+    assert alternation(t, short) is None
+
+
+def test_fig6_shows_the_alternation_and_fig7_names_the_variant():
+    """Fig. 6 draws a held torque as steps, says in its caption which joint alternates at the start and enlarges
+    the first samples; Fig. 7 (the weights, which depend on the variant: docs/claims.md) names the variant
+    the figure plots; every figure carries it."""
+    from robofmu.robots.report import paper_figures
+
+    t = np.arange(0, 1.0 + 1e-9, 1e-3)
+    k = np.arange(t.size)
+    tau = np.column_stack([-100 * np.exp(-t / 0.02), -60 * np.exp(-t / 0.02) + 30 * (-0.6) ** k])
+    runs = {"proposed": _synthetic_loop(t, tau, True, "paper.toml: digital controllers, gauss-seidel every 1 ms"),
+            "comparison": _synthetic_loop(t, -90 * np.exp(-np.column_stack([t, t]) / 0.02), True,
+                                          "paper.toml: digital controllers, gauss-seidel every 1 ms")}
+    figs = paper_figures(runs, None)
+    titles = {num: f for num, f in zip((3, 4, 5, 6, 7), figs)}
+    fig6 = titles[6]
+    ax_j2_inset = fig6.axes[3]
+    assert "joint 2: the held torque alternates at the start" in fig6.axes[0].get_title()
+    assert "proposed: alternates, x-0.60 per sample" in ax_j2_inset.get_title()
+    assert "alternates" not in fig6.axes[1].get_title()  # joint 1 is smooth
+    assert ax_j2_inset.get_lines()[0].get_drawstyle() == "steps-post"
+    assert ax_j2_inset.child_axes and ax_j2_inset.child_axes[0].get_lines()  # the enlarged first samples
+    fig7 = titles[7]
+    assert "paper.toml: digital controllers, gauss-seidel every 1 ms" in fig7.axes[0].get_title()
+    for f in figs:
+        assert any("gauss-seidel every 1 ms" in x.get_text() for x in f.texts)
+
+
+def test_the_paper_report_says_how_it_got_the_effort_and_the_peak(tmp_path):
+    """scenarios/paper.toml records every 1 ms exchange: its torque is what the plants hold over each step, so
+    the effort is the sum of tau_k^2 h (exact) and the peak the largest recorded value; recorded every 2 ms the
+    effort is the trapezoidal rule of the samples, and summary.json says why.  The keys users read stay."""
+    from robofmu.cosim.run import run
+
+    paper = os.path.join(ROOT, "scenarios", "paper.toml")
+    keys = {"t_end", "windows", "max_abs_z1_ss", "rms_z1", "peak_abs_tau", "effort_tau2", "final_z1",
+            "settling_time_1e-4", "observer_error_abs"}
+    a = run(paper, None, progress=False, quiet=True, plots=False, overrides={"stop_time": 0.02})
+    m = a.summary["controllers"]["proposed"]["metrics"]
+    assert keys <= set(m) and m["methods"] == {"peak_abs_tau": "held", "effort_tau2": "held"}
+    tau = a.loops["proposed"]["tau"]
+    np.testing.assert_allclose(m["effort_tau2"], np.sum(tau[:-1] ** 2, axis=0) * 1e-3, rtol=1e-13)
+    assert m["peak_abs_tau"] == pytest.approx(np.max(np.abs(tau), axis=0).tolist(), rel=1e-15)
+    b = run(paper, None, progress=False, quiet=True, plots=False, overrides={"stop_time": 0.02, "output_interval": 2e-3})
+    mb = b.summary["controllers"]["proposed"]["metrics"]
+    assert mb["methods"]["effort_tau2"] == "trapezoid" and "output_interval" in mb["methods"]["why"]
+    tb = b.loops["proposed"]
+    np.testing.assert_allclose(mb["effort_tau2"], np.trapezoid(tb["tau"] ** 2, tb["time"], axis=0), rtol=1e-12)
