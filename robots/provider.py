@@ -8,9 +8,11 @@ through the objects here, which implement robofmu.cosim.providers.Provider and R
   builds their FMUs (with the build's DefaultExperiment, robots/stability.py), names the files each is
   made from (its FMU cache key hashes them) and checks a scenario's step for its loops;
 * `PaperReport` is the paper report: for every plant -> controller <- trajectory loop of a graph the
-  paper's metrics (robots/reference.py summary_metrics over the run's horizon) in summary.json
-  "controllers", Figures 3-10 (robots/report.py), the CVODES reference with `reference = true`, and the
-  per-run columns of a sweep.
+  paper's metrics (robots/reference.py summary_metrics over the run's horizon: windowed maxima and
+  settling times from cosim.metrics.one_metric, the effort and the peak of the torque the plant
+  receives, `held_torque`, and "methods" saying how each was obtained) in summary.json "controllers",
+  Figures 3-10 (robots/report.py, each naming the variant it plots), the CVODES reference with
+  `reference = true`, and the per-run columns of a sweep.
 
 It is registered through the entry point group "robofmu.providers" (pyproject.toml).
 """

@@ -6,7 +6,10 @@ are recorded).  For each loop, `loop_signals` assembles the signal dict of the r
 (robots/reference.closed_loop_signals): time, q, qd, xd, xd_dot, z1, z2, tau, alpha, alpha_dot, S1,
 nn, W_norm, omega_hat, tau_f, tau_bias, omega and, when P is a built-in plant, the network's target
 and approximation error eps.  `paper_figures` draws the paper's Figures 3-10 from such dicts
-(reference or co-simulation).  Figures are made without pyplot (no backend is forced) and written
+(reference or co-simulation); every figure names the variant it plots (the dicts' "_variant": scenario,
+the controllers' discretization, ordering and step), Fig. 7 in its title; Fig. 6 draws a torque the
+plant holds between exchanges ("tau_held") as steps and names, with its measured per-sample ratio, a
+start-up alternation (`alternation`) in the caption, enlarging the first samples.  Figures are made without pyplot (no backend is forced) and written
 to a temporary name and renamed, so an interrupted run leaves no half-drawn figure.
 """
 from __future__ import annotations
