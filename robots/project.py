@@ -55,6 +55,9 @@ FMUS: dict[str, str] = {
     "trajectory": "trajectory",
     "disturbance": "disturbance",
 }
+# every built-in model's stem: the build's five (FMUS) and the model-based tau_0 of eq. 13, which a scenario
+# may use (an ideal baseline, docs/claims.md) but `robofmu build` does not write
+STEMS: dict[str, str] = {**FMUS, "controller_model_based": "model-based"}
 
 
 # Appended to build.CFLAGS (-O2 ...) for the paper FMUs: -O3 (loop vectorization of the 256-node RBF
@@ -123,7 +126,7 @@ def _json_check(raw, where: str) -> None:
 
 
 def make_block(cfg: BuildConfig, stem: str):
-    return cfg.make_block(FMUS[stem], stem)
+    return cfg.make_block(STEMS[stem], stem)
 
 
 def blocks_from_config(raw: dict, where: str = "config") -> dict:
@@ -199,7 +202,7 @@ def _write_json_atomic(path: str, data: dict) -> None:
         raise
 
 
-KINDS_OF = {kind: stem for stem, kind in FMUS.items()}  # built-in kind -> file stem
+KINDS_OF = {kind: stem for stem, kind in STEMS.items()}  # built-in kind -> file stem
 
 
 def build_set(raw: dict, targets: dict, fmi_version: int = 2, extra_cflags=None, executor=None,

@@ -417,3 +417,22 @@ def test_the_start_up_alternation_is_the_sampled_velocity_loop():
         for m in 1 - 1e-3 * obs:
             assert np.min(np.abs(ev - m)) < 0.01 * abs(m) + 2e-3, (disc, m, ev)
     assert np.all(C.sampled_loop_multipliers(2e-4, "rk4").real > 0)
+
+
+def test_the_model_based_baseline_runs_in_a_scenario_and_matches_the_monolithic_loop():
+    """A scenario instance of the built-in `model-based` kind (tau_0 of eq. 13 with the true f, the claims' ideal
+    baseline, which `robofmu build` does not write) is built through the provider like the other kinds and,
+    co-simulated, follows the monolithic CVODES loop: z1 within 1e-3 of its scale over 0.3 s and within 1e-4
+    after the first 50 ms (the held torque of the first steps differs most).  About 10 s (one more FMU)."""
+    from robofmu.robots.config import config_from_dict
+    from robofmu.robots.reference import closed_loop_signals, paper_loop, simulate_cvodes
+
+    cosim = C.run_graph(C.paper_graph(loops=("model_based",), stop_time=0.3))["model_based"]
+    cl = paper_loop(config_from_dict({}), "model-based")
+    ref = closed_loop_signals(cl, simulate_cvodes(cl, 0.3, 1e-3))
+    assert np.allclose(cosim["time"], ref["time"])
+    scale = np.max(np.abs(ref["z1"]), axis=0)
+    err = np.abs(cosim["z1"] - ref["z1"])
+    assert np.all(np.max(err, axis=0) <= 1e-3 * scale)
+    assert np.all(np.max(err[ref["time"] >= 0.05], axis=0) <= 1e-4 * scale)
+    assert np.all(np.abs(ref["z1"][-1]) < 0.1 * scale)  # the ideal controller drives z1 towards 0 (7 %, 5 % by 0.3 s)
