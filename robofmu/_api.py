@@ -98,8 +98,8 @@ def reference(controller: str = "proposed", *, t_end: float = 40.0, dt_out: floa
     summ = summary_metrics(sig, windows=metric_windows(0.0, t_end))
     summ.update({"controller": controller, "method": tr.method, "complete": tr.complete, "message": tr.message})
     table = {"time": sig["time"]}
-    for k, v in sig.items():
-        if k != "time":
+    for k, v in sig.items():  # the per-joint time series (not the peak record, the variant label)
+        if k != "time" and isinstance(v, np.ndarray) and v.ndim == 2 and v.shape[0] == sig["time"].size:
             table.update({f"{k}[{j + 1}]": v[:, j] for j in range(v.shape[1])})
     return Result(table, {}, {"complete": tr.complete, "message": tr.message,
                               "controllers": {controller: {"metrics": summ}}}, {controller: sig})
