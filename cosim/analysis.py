@@ -350,18 +350,24 @@ class _Node:
             d = float(w @ dx_w[g])
             others = np.setdiff1d(np.arange(nx), g)
             leak = max(float(np.max(np.abs(dx_w[others]))) if others.size else 0.0,
-                       float(np.max(np.abs(dy_w))) if dy_w.size else 0.0, float(np.max(np.abs(dx_w[g] - d * w))))
+                       float(np.max(np.abs(dy_w))) if dy_w.size else 0.0)
             ref = max(1.0, float(np.max(np.abs(A[:, rest]))) if rest.size else 1.0)
-            if not np.isfinite(leak) or leak > 1e-6 * ref:
+            # inside the group: d w within the tolerance that made it a group (a member whose own rate differs,
+            # equal only at the step the structure was learned at, shows here)
+            spread = float(np.max(np.abs(dx_w[g] - d * w)))
+            if not (np.isfinite(leak) and np.isfinite(spread)) or leak > 1e-6 * ref \
+                    or spread > 2 * _diag_tol(d, 1e-3) * float(np.max(np.abs(w))):
                 self._structure = None
                 return None, None
-            A[np.ix_(g, g)] = d * np.eye(g.size)
+            # A[:, g] is still zero here: its coupling out of the group, then d on its diagonal
+            gs = slice(int(g[0]), int(g[-1]) + 1) if g[-1] - g[0] + 1 == g.size else g  # contiguous: a view
             if V.shape[1]:
                 AX = np.column_stack([o[0] for o in out[:-1]])  # A[:, g] V
                 CY = np.column_stack([o[1] for o in out[:-1]])  # C[:, g] V
                 AX[g] = 0.0  # inside the group the map is d I (checked above): only its coupling out of it
-                A[:, g] += AX @ V.T
-                C[:, g] = CY @ V.T
+                A[:, gs] = AX @ V.T
+                C[:, gs] = CY @ V.T
+            A[g, g] = d
         return A, C
 
     def _model_exchange(self, t, h) -> LinearStep:
@@ -679,8 +685,15 @@ def compose(nodes: list, lin: dict, links: list, ordering: str) -> Composed:
 # eigenvalues
 
 
-def _scalar_groups(M: np.ndarray, min_size: int = 24, rtol: float = 1e-6) -> list:
-    """Index sets g on which M acts as d I (equal diagonal entries within rtol, zero off-diagonal entries
+def _diag_tol(d0: float, rtol: float) -> float:
+    """How far a diagonal entry may be from d0 and still count as equal: rtol of d0's distance from 1 (a step
+    map's diagonal is 1 - h rate + ...: rtol of the rate, however small the step), at least 1e-11 (finite-
+    difference rounding)."""
+    return max(1e-11 * max(1.0, abs(d0)), rtol * abs(1.0 - d0))
+
+
+def _scalar_groups(M: np.ndarray, min_size: int = 24, rtol: float = 1e-3) -> list:
+    """Index sets g on which M acts as d I (diagonal entries equal within _diag_tol, zero off-diagonal entries
     among them): the coordinates reduced_eigenvalues splits off."""
     n = M.shape[0]
     if n < 2 * min_size:
@@ -689,22 +702,33 @@ def _scalar_groups(M: np.ndarray, min_size: int = 24, rtol: float = 1e-6) -> lis
     order = np.argsort(d, kind="stable")
     groups, start = [], 0
     for k in range(1, n + 1):
-        if k == n or abs(d[order[k]] - d[order[start]]) > rtol * max(1.0, abs(d[order[start]])):
+        if k == n or abs(d[order[k]] - d[order[start]]) > _diag_tol(float(d[order[start]]), rtol):
             g = np.sort(order[start:k])
-            # members coupled to other members of the run (a state whose diagonal happens to be close to d,
-            # at a small step every diagonal is close to 1) leave it; the rest is the group
-            while g.size >= min_size:
-                sub = M[np.ix_(g, g)] != 0.0
-                np.fill_diagonal(sub, False)
-                count = sub.sum(axis=0) + sub.sum(axis=1)
-                if not count.any():
+            if g.size >= min_size:
+                g = _uncoupled(M, g)
+                if g.size >= min_size:
                     groups.append(g)
-                    break
-                # an intruder is coupled to most of the run, a member of the group to the few intruders only
-                many = count > g.size // 2
-                g = g[~many] if many.any() else g[count == 0]
             start = k
     return groups
+
+
+def _uncoupled(M: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """The members of a run g of equal diagonal entries that no other member couples to: the states whose
+    diagonal happens to be close to d (at a small step every diagonal is close to 1) leave, the most coupled
+    first (a decoupled weight is coupled only to the few states of its joint's law, each of which is coupled to
+    all of that joint's weights), until no coupling is left among the rest."""
+    sub = M[np.ix_(g, g)] != 0.0
+    np.fill_diagonal(sub, False)
+    sub |= sub.T
+    deg = sub.sum(axis=0)
+    keep = np.ones(g.size, dtype=bool)
+    while True:
+        top = int(deg[keep].max()) if keep.any() else 0
+        if top == 0:
+            return g[keep]
+        out = keep & (deg == top)
+        keep &= ~out
+        deg = deg - sub[:, out].sum(axis=1)
 
 
 def reduced_eigenvalues(M: np.ndarray, groups: list, rtol: float = 1e-12, vectors: bool = True) -> tuple:

@@ -134,6 +134,29 @@ def _unzip_dir(fmu_path: str, cache: dict) -> str:
     return cache[fmu_path]
 
 
+_MD_CACHE: dict = {}  # sha256 of modelDescription.xml -> fmpy ModelDescription (read-only here)
+
+
+def _model_description(unzipdir: str, read):
+    """fmpy's ModelDescription of an unzipped FMU, read once per process for each modelDescription.xml content:
+    a 7-joint controller's takes ~70 ms to parse, and an analysis makes a master per operating point.  Nothing
+    in the master changes the object."""
+    import hashlib
+
+    try:
+        with open(os.path.join(unzipdir, "modelDescription.xml"), "rb") as fh:
+            key = hashlib.sha256(fh.read()).hexdigest()
+    except OSError:
+        return read(unzipdir)
+    md = _MD_CACHE.get(key)
+    if md is None:
+        md = read(unzipdir)
+        if len(_MD_CACHE) >= 64:
+            _MD_CACHE.pop(next(iter(_MD_CACHE)))
+        _MD_CACHE[key] = md
+    return md
+
+
 @dataclass
 class _Elem:
     """One connectable/recordable unit: an FMI 2 scalar, or an FMI 3 scalar or whole array."""
@@ -180,7 +203,7 @@ class _Inst:
         self.spec = spec
         self.unzipdir = unzipdir
         try:
-            self.md = read_model_description(unzipdir)
+            self.md = _model_description(unzipdir, read_model_description)
         except Exception as e:
             raise CosimError(f"instance {spec.name}: {spec.fmu}: modelDescription.xml cannot be read: {e}") from None
         cs, me = self.md.coSimulation, self.md.modelExchange

@@ -226,3 +226,35 @@ def test_python_api_and_an_ssp_archive_give_the_same_analysis(tmp_path, fmu_cach
     for o in ("jacobi", "gauss-seidel", "gauss-seidel-pc"):
         assert a["orderings"][o]["limit_s"] == pytest.approx(b["orderings"][o]["limit_s"], rel=1e-12)
     assert b["instances"]["plant"]["method"] == "fmu-state"
+
+
+def test_weight_groups_leave_out_the_law_states_and_the_integrators():
+    """The step map of an adaptive controller at a tiny step h: 300 decoupled weights (rate 0.02 1/s, so
+    1 - d = 3.1e-7), each driven by one of three law states (rate 5 1/s) that reach 100 weights each, and two
+    integrators (diagonal exactly 1, within 3.1e-7 of the weights': equal to them for any absolute tolerance
+    above that) fed by the law states.  The group is the 300 weights, neither the law states (coupled to a
+    third of the run each) nor the integrators (another rate) are in it, and the reduced eigenvalues are
+    numpy's eigenvalues of the whole matrix."""
+    from robofmu.cosim.analysis import _scalar_groups, reduced_eigenvalues
+
+    rng = np.random.default_rng(5)
+    h, nw = 1.5625e-5, 300
+    n = nw + 3 + 2
+    M = np.zeros((n, n))
+    M[np.arange(nw), np.arange(nw)] = 1 - h * 0.02
+    law = nw + np.arange(3)
+    integ = nw + 3 + np.arange(2)
+    M[law, law] = 1 - h * 5.0
+    M[integ, integ] = 1.0
+    for j, s in enumerate(law):
+        w = np.arange(j * 100, (j + 1) * 100)
+        M[w, s] = h * rng.uniform(0.5, 2.0, 100)  # the law drives its weights
+        M[s, w] = h * rng.uniform(-1e-3, 1e-3, 100)  # and the weights feed back through the output
+    M[np.ix_(integ, law)] = h * rng.uniform(0.5, 1.0, (2, 3))
+    groups = _scalar_groups(M)
+    assert len(groups) == 1 and np.array_equal(groups[0], np.arange(nw))
+    full = np.linalg.eigvals(M)
+    red = reduced_eigenvalues(M, groups, vectors=False)[0]
+    assert red.size == full.size
+    assert max(np.min(np.abs(red - z)) for z in full) < 1e-12
+    assert max(np.min(np.abs(full - z)) for z in red) < 1e-12
