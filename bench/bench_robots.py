@@ -28,6 +28,10 @@ Two more measurements (each alone, so that they can be run on a quieter machine)
         also analyses to report the limits in build.json), R paired rounds in rotating order; the median
         ratio with min and max of the wall and the CPU time, and each FMU's generate and compile seconds of
         the last round.
+    .venv/bin/python bench/bench_robots.py --cold-build --with-analysis [--rounds R] [--arms panda_like]
+        The same without [experiment] step: each build analyses both loops through its FMUs (robots/stability.py,
+        cosim/analysis.py) and writes the suggested step into them, as a first `robofmu build` of an arm does;
+        the FMU, object and analysis caches fresh in every round.
     .venv/bin/python bench/bench_robots.py --accuracy
         0.5 s of motion of each arm of tests/test_robots.py (free, and under a constant torque: gravity held
         plus ~2 rad/s^2 per joint, from the tests' random start state) and of the paper's table arm: plant.fmu
@@ -283,9 +287,14 @@ def _build_without_analysis():
     return lambda out_dir, cfg: project.build_all(out_dir, config_path=cfg, warn=lambda s: None)
 
 
-def cold_build(rounds, arms, work):
-    """Cold build of each arm's five FMUs against the paper's 2-link build, [experiment] step given, no analysis."""
-    build = _build_without_analysis()
+def cold_build(rounds, arms, work, analysis=False):
+    """Cold build of each arm's five FMUs against the paper's 2-link build, [experiment] step given, no analysis;
+    analysis: as `robofmu build` makes them without [experiment] step (build_all: the FMUs with a provisional
+    step, both loops analysed through them, the suggested step written in), the analysis cache fresh too."""
+    from robofmu.robots import project
+
+    build = (lambda out_dir, cfg: project.build_all(out_dir, config_path=cfg, warn=lambda s: None)) if analysis \
+        else _build_without_analysis()
     cases = {"paper_2link (table)": None, **{a: a for a in arms}}
     times = {k: [] for k in cases}
     cpu = {k: [] for k in cases}
@@ -300,7 +309,8 @@ def cold_build(rounds, arms, work):
             cfg = os.path.join(d, "build.toml")
             os.makedirs(d)
             with open(cfg, "w") as fh:
-                fh.write(("" if cases[k] is None else f'[robot]\nurdf = "{cases[k]}"\n') + "[experiment]\nstep = 1e-3\n")
+                fh.write(("" if cases[k] is None else f'[robot]\nurdf = "{cases[k]}"\n')
+                         + ("" if analysis else "[experiment]\nstep = 1e-3\n"))
             os.environ["ROBOFMU_CACHE"] = os.path.join(d, "cache", "fmus")  # cold: no FMU or object cache
             t, c = time.perf_counter(), _cpu_seconds()
             res = build(os.path.join(d, "out"), cfg)
@@ -308,7 +318,8 @@ def cold_build(rounds, arms, work):
             cpu[k].append(_cpu_seconds() - c)
             last[k] = res
     base = "paper_2link (table)"
-    print(f"cold build (5 FMUs, 2 workers, [experiment] step = 1 ms, no step analysis): {rounds} paired rounds, "
+    how = "the step analysed, as robofmu build does" if analysis else "[experiment] step = 1 ms, no step analysis"
+    print(f"cold build (5 FMUs, 2 workers, {how}): {rounds} paired rounds, "
           f"load average {min(loads):.1f} .. {max(loads):.1f}")
     print(f"{'arm':<22}{'wall s':>8}{'/ paper (median, min..max)':>30}{'CPU s':>8}{'/ paper':>22}"
           f"   per FMU (last round): generate + compile s")
@@ -399,6 +410,8 @@ def main(argv=None):
     ap.add_argument("--baseline", help="--plant-cost: the baseline plant.fmu (default: fixed-step RK4 of today's code)")
     ap.add_argument("--steps", type=int, default=200000, help="--plant-cost: doSteps per C harness run")
     ap.add_argument("--cold-build", action="store_true", help="cold builds of --arms against the paper's 2-link build")
+    ap.add_argument("--with-analysis", action="store_true", help="--cold-build: without [experiment] step, so that "
+                    "each build analyses its loops (what a first robofmu build costs)")
     ap.add_argument("--accuracy", action="store_true", help="0.5 s of motion per arm against Pinocchio")
     args = ap.parse_args(argv)
     if args.accuracy:
@@ -412,7 +425,7 @@ def main(argv=None):
                 os.environ["ROBOFMU_CACHE"] = os.path.join(work, "cache", "fmus")
                 plant_cost(args.rounds, args.steps, args.baseline, work)
             if args.cold_build:
-                cold_build(args.rounds, [a for a in args.arms.split(",") if a], work)
+                cold_build(args.rounds, [a for a in args.arms.split(",") if a], work, args.with_analysis)
         return
     load0 = os.getloadavg()
     rows = []
