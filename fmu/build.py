@@ -346,11 +346,15 @@ def _write_zip_atomically(root: str, fmu_path: str, prefix: str) -> None:
 
 def build_fmu(block: Block, fmu_path: str, model_identifier: str | None = None, step_size: float = 1e-3,
               keep_dir: str | None = None, extra_cflags: list[str] | None = None, jobs: int = 2,
-              stop_time: float = 40.0, *, start_time: float = 0.0, tolerance: float = 1e-6,
+              stop_time: float = 40.0, *, start_time: float = 0.0, tolerance: float | None = None,
               fmi_version: int = 2, platforms=None) -> BuildResult:
     """Build `block` into the FMU `fmu_path` (atomically replaced), Co-Simulation and Model Exchange.
 
-    step_size, start_time, stop_time, tolerance: the DefaultExperiment (the application decides).
+    step_size, start_time, stop_time, tolerance: the DefaultExperiment (the application decides; tolerance
+    None: the start value of the model's tolerance parameter, if it has one, else 1e-6: fmu/spec.py make_spec).
+    A model whose error-controlled integrator's rtol is a tunable parameter takes an importer's tolerance
+    (fmi2SetupExperiment, fmi3EnterInitializationMode) as that parameter's value, unless the importer sets
+    the parameter itself (docs/fmu.md).
     fmi_version: 2 (FMI 2.0) or 3 (FMI 3.0); the model code is the same, only the wrapper differs.
     keep_dir: if given, the unzipped FMU tree (plus obj/) is copied there for inspection.
     extra_cflags: appended to the compile flags of every file (e.g. ["-Werror"]), on every platform.

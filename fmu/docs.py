@@ -312,6 +312,13 @@ def index_html(spec: FmuSpec, block, fmi_version: int, guid: str, date: str, mod
             else "inputs held"
         L.append(f"<p>Co-Simulation step (fmi{fmi_version}DoStep): {_e(integ)}, "
                  f"{_e(spec.options.get('substeps', 1))} substep(s) per communication step, {held}.</p>")
+        tp = spec.tolerance_parameter()
+        if tp is not None:
+            init = "fmi2SetupExperiment" if fmi_version == 2 else "fmi3EnterInitializationMode"
+            L.append(f"<p>The integrator's relative tolerance is the parameter "
+                     f"<code>{_e(spec.options['rtol_parameter'])}</code>: a tolerance given in {init} sets it "
+                     f"(within its range {_e(fmt_real(tp[1]))} .. {_e(fmt_real(tp[2]))}), unless the importer sets "
+                     "the parameter itself.</p>")
     L += _table(["Function", "signature", "CasADi instructions"], _functions(block, spec), ' id="functions"')
     ft = _feedthrough(spec)
     L.append("<p>Direct feedthrough: " + ("; ".join(_e(x) for x in ft) if ft else "no output depends directly on an "

@@ -170,12 +170,14 @@ def model_c(spec: FmuSpec, gen: GeneratedC) -> str:
         L += [f"static int rf_output_step(rf_work_t *work, {sig}) {{",
               "    (void)work; (void)t; (void)h; (void)x; (void)u; (void)p; (void)y; (void)x_next;",
               "    return -1;", "}", ""]
+    tol = spec.tolerance_parameter() or (-1, 0.0, 1.0)
     L += ["/* the model, as the wrappers see it (robofmu_model.h) */",
           "const rf_model_t rf_model = {",
           "    RF_MODEL_IDENTIFIER_STR, RF_GUID,",
           "    RF_NX, RF_NU, RF_NP, RF_NY, RF_NVARS, RF_NVARS3, RF_MAX_OUTPUT_DER_ORDER,",
           "    RF_SZ_ARG, RF_SZ_RES, RF_SZ_IW, RF_SZ_W,",
           "    RF_HAS_OUTPUT_STEP, RF_STEP_USES_TIME,",
+          f"    {tol[0]}, {c_double(tol[1])}, {c_double(tol[2])}, /* the parameter an importer's tolerance sets */",
           "    rf_vars, rf_vars3, rf_u_start, rf_p_start, rf_x_nominal, rf_u_feeds_y,",
           "    rf_init, rf_output, rf_deriv, rf_step, rf_output_step, rf_step_du, rf_output_der, rf_jvp, rf_jvp_init,",
           "};", ""]

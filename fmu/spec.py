@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 from xml.sax.saxutils import quoteattr
 
 import casadi as ca
+import numpy as np
 
 from ..codegen.block import Block, Signal
 from ..codegen.cgen import dense_function
@@ -163,6 +164,18 @@ class FmuSpec:
         outputs are held between samples; the derivative of its continuous-time equations would mislead a
         master that extrapolates with it)."""
         return 0 if (self.options or {}).get("sampled") else 1
+
+    def tolerance_parameter(self) -> tuple | None:
+        """(index in p, min, max) of the tunable scalar parameter that is the error-controlled integrator's
+        relative tolerance (options["rtol_parameter"], codegen/model.py), which the FMU sets to the tolerance an
+        importer gives in fmi2SetupExperiment / fmi3EnterInitializationMode (docs/fmu.md); None if there is none."""
+        name = (self.options or {}).get("rtol_parameter")
+        v = self._names.get(name) if name else None
+        if v is None or v.array != "p" or v.variability != "tunable":
+            return None
+        lo = v.min if v.min is not None and v.min > 0 else 0.0
+        hi = v.max if v.max is not None and v.max < 1 else 1.0
+        return v.index, float(lo), float(hi)
 
     def vr(self, array: str, index: int) -> int:
         return self._index[(array, index)].value_reference
@@ -387,9 +400,18 @@ def _fmi3_variables(block: Block) -> list[Fmi3Variable]:
 
 
 def make_spec(block: Block, model_identifier: str | None = None, step_size: float = 1e-3,
-              start_time: float = 0.0, stop_time: float = 40.0, tolerance: float = 1e-6) -> FmuSpec:
-    """The FMU spec of `block` (raises ModelError for names or values FMI cannot carry)."""
+              start_time: float = 0.0, stop_time: float = 40.0, tolerance: float | None = None) -> FmuSpec:
+    """The FMU spec of `block` (raises ModelError for names or values FMI cannot carry).
+
+    tolerance: the DefaultExperiment's; None: the start value of the parameter that is the model's
+    integrator tolerance (FmuSpec.tolerance_parameter: an importer that passes the DefaultExperiment's
+    tolerance then runs the model as declared), else 1e-6."""
     block.check()
+    if tolerance is None:
+        name = (block.options or {}).get("rtol_parameter")
+        sig = next((s for s in block.parameters if s.name == name), None) if name else None
+        start = np.asarray(sig.start, dtype=float).ravel() if sig is not None else np.zeros(0)
+        tolerance = float(start[0]) if start.size == 1 and 0 < start[0] < 1 else 1e-6
     mid = model_identifier or re.sub(r"[^A-Za-z0-9_]", "_", block.name)
     if not _CID_RE.match(mid):
         raise ModelError("model_identifier", mid, "must be a C identifier (it names the binary and C symbols)")

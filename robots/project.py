@@ -8,8 +8,9 @@ disturbance sources) in one call: the paper's 2-link arm, any planar table, or a
         robot = {"urdf": "ARM.urdf", "joints": [...], "tip": "LINK"}: the [robot] table (robots/config.py),
         over the configuration's (the CLI's --urdf/--joints/--tip).
 
-The DefaultExperiment (startTime, stopTime, tolerance, stepSize) is the same in every FMU of a build:
-the step is robots.stability.suggested_step of the Jacobi stability limit of the loops
+The DefaultExperiment (startTime, stopTime, tolerance, stepSize) is the same in every FMU of a build, but
+the plant's tolerance is its integrator's rtol ([plant] rtol, by default [experiment] tolerance: an importer
+that passes the DefaultExperiment's tolerance sets that parameter, docs/fmu.md), and the step is robots.stability.suggested_step of the Jacobi stability limit of the loops
 trajectory -> controller <-> plant <- disturbance of both controllers (smallest of the two),
 unless [experiment] step or step_size is given; a step above the limit is built but warned about
 (stderr and build.json "warnings").
@@ -164,6 +165,8 @@ def _build_one(raw: dict, stem: str, fmu_path: str, experiment: dict, cc_jobs: i
     block = make_block(cfg, stem)
     t1 = time.perf_counter()
     kw = {"fmi_version": fmi_version} if fmi_version != 2 else {}
+    if block.options.get("rtol_parameter"):  # the plant: its DefaultExperiment tolerance is its rtol (build_fmu)
+        experiment = {k: v for k, v in experiment.items() if k != "tolerance"}
     res = build_fmu(block, fmu_path, model_identifier=stem, jobs=cc_jobs, extra_cflags=extra_cflags, **experiment, **kw)
     res.timings["block_seconds"] = t1 - t0
     res.timings["wall_seconds"] = time.perf_counter() - t0
@@ -266,8 +269,8 @@ def build_set(raw: dict, targets: dict, fmi_version: int = 2, extra_cflags=None,
             else:
                 report["warnings"] = []
         if de != experiment:
-            for k in todo:
-                set_default_experiment(todo[k], **de)
+            for k in todo:  # the tolerance as built (a plant's is its rtol, _build_one)
+                set_default_experiment(todo[k], **{**de, "tolerance": None})
                 results[k].spec.step_size = de["step_size"]
         experiment = de
     for r in results.values():

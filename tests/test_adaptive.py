@@ -166,3 +166,64 @@ def test_tunable_rtol_and_a_step_that_cannot_be_met_is_discarded(osc_fmu):
     assert f.getReal([vr["x"]])[0] == got
     f.terminate()
     f.freeInstance()
+
+
+def _block_x(blk, rtol, h):
+    p = blk.params_with(rtol=rtol)
+    return float(np.array(blk.step(0.0, h, blk.init(p, blk.u0()), blk.u0(), p))[0, 0])
+
+
+@pytest.mark.parametrize("fmi", [2, 3])
+def test_an_importers_tolerance_is_the_integrators(osc_fmu, tmp_path, fmi):
+    """The tolerance an importer gives (fmi2SetupExperiment, fmi3EnterInitializationMode) sets the tunable rtol
+    parameter, so the step is the Block's with that rtol, bit for bit; without one the declared rtol (1e-8,
+    also the DefaultExperiment's tolerance) stays; an rtol the importer set itself wins; a tolerance below the
+    parameter's declared min is raised to it with a warning status, one not in (0, 1) leaves rtol alone with a
+    warning.  fmpy's simulate_fmu passes its relative_tolerance the same way."""
+    from fmpy import extract, read_model_description, simulate_fmu
+    from fmpy.fmi2 import FMU2Slave
+    from fmpy.fmi3 import FMU3Slave
+
+    from robofmu.fmu.build import build_fmu
+
+    blk, path = osc_fmu
+    if fmi == 3:
+        path = str(tmp_path / "osc3.fmu")
+        build_fmu(blk, path, model_identifier="osc", extra_cflags=["-Werror"], fmi_version=3)
+    md = read_model_description(path)
+    assert float(md.defaultExperiment.tolerance) == 1e-8
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    unzip = extract(path)
+    h = 0.5
+
+    def run(tol=None, own=None):
+        f = (FMU2Slave if fmi == 2 else FMU3Slave)(guid=md.guid, unzipDirectory=unzip, modelIdentifier="osc",
+                                                  instanceName="osc")
+        f.instantiate()
+        if own is not None:
+            (f.setReal if fmi == 2 else f.setFloat64)([vr["rtol"]], [own])
+        if fmi == 2:
+            status = f.fmi2SetupExperiment(f.component, tol is not None, tol or 0.0, 0.0, False, 0.0)
+            f.enterInitializationMode()
+        else:
+            status = f.fmi3EnterInitializationMode(f.component, tol is not None, tol or 0.0, 0.0, False, 0.0)
+        f.exitInitializationMode()
+        get = f.getReal if fmi == 2 else f.getFloat64
+        rtol = get([vr["rtol"]])[0]
+        f.doStep(0.0, h)
+        x = get([vr["x"]])[0]
+        f.terminate()
+        f.freeInstance()
+        return status, rtol, x
+
+    assert run() == (0, 1e-8, _block_x(blk, 1e-8, h))
+    assert run(1e-4) == (0, 1e-4, _block_x(blk, 1e-4, h))
+    assert _block_x(blk, 1e-4, h) != _block_x(blk, 1e-8, h)
+    assert run(1e-4, own=1e-3) == (0, 1e-3, _block_x(blk, 1e-3, h))
+    assert run(1e-20) == (1, 1e-14, _block_x(blk, 1e-14, h))  # status 1: fmiXWarning
+    assert run(2.0) == (1, 1e-8, _block_x(blk, 1e-8, h))
+    # fmpy: its relative_tolerance reaches the integrator; the exact solution tells the runs apart
+    res = {tol: simulate_fmu(path, stop_time=2.0, output_interval=0.5, relative_tolerance=tol, output=["x"])
+           for tol in (1e-3, 1e-9)}
+    err = {tol: abs(float(r["x"][-1]) - exact(2.0, 1.0, 0.0, 0.0)[0]) for tol, r in res.items()}
+    assert err[1e-9] < 1e-7 < err[1e-3]

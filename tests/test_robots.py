@@ -561,3 +561,27 @@ def test_a_scenario_reuses_an_equal_robofmu_build(tmp_path, monkeypatch):
 
     assert sha(fmus["plant"]) == sha(res["plant"].path) and sha(fmus["proposed"]) == sha(res["controller_proposed"].path)
     assert logged == ["using 2 cached FMUs (built earlier from the same sources and settings): controller_proposed, plant"]
+
+
+def test_the_plants_default_experiment_tolerance_is_its_rtol(tmp_path):
+    """[plant] rtol = 1e-8 with [experiment] tolerance 1e-6: the plant FMU declares 1e-8 (an importer passing the
+    DefaultExperiment's tolerance sets rtol to it, docs/fmu.md), the other FMUs of the build 1e-6; without
+    [plant] rtol the plant's rtol and tolerance are the experiment's."""
+    from fmpy import read_model_description
+
+    from robofmu.robots.project import build_set
+
+    def tolerances(raw, sub):
+        paths = {k: str(tmp_path / sub / f"{k}.fmu") for k in ("plant", "trajectory")}
+        build_set(raw, paths)
+        out = {}
+        for k, p in paths.items():
+            md = read_model_description(p)
+            rtol = [v.start for v in md.modelVariables if v.name == "rtol"]
+            out[k] = (float(md.defaultExperiment.tolerance), float(rtol[0]) if rtol else None)
+        return out
+
+    assert tolerances({"plant": {"rtol": 1e-8}, "experiment": {"step": 1e-3}}, "a") == \
+        {"plant": (1e-8, 1e-8), "trajectory": (1e-6, None)}
+    assert tolerances({"experiment": {"step": 1e-3, "tolerance": 1e-7}}, "b") == \
+        {"plant": (1e-7, 1e-7), "trajectory": (1e-7, None)}

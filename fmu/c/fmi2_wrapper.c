@@ -162,6 +162,7 @@ typedef struct {
     fmi2CallbackFreeMemory free_memory;
     fmi2ComponentEnvironment environment;
     char *instance_name;
+    int tol_set; /* the importer set the tolerance parameter (rf_model.tol_p) itself: its tolerance does not */
 } rf_instance_t;
 
 /* ------------------------------------------------------------------------------------ */
@@ -334,6 +335,7 @@ static void rf_log_call(const rf_instance_t *S, const char *fname) {
 static void rf_set_start_values(rf_instance_t *S, int fmu_type) {
     rf_core_start_values(&S->d, fmu_type);
     S->d.machine_state = RF_Instantiated;
+    S->tol_set = 0;
 }
 
 /* ------------------------------------------------------------------------------------ */
@@ -474,9 +476,8 @@ void fmi2FreeInstance(fmi2Component c) {
 
 fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean toleranceDefined, fmi2Real tolerance,
                                fmi2Real startTime, fmi2Boolean stopTimeDefined, fmi2Real stopTime) {
+    int tol_how;
     RF_BEGIN(fmi2SetupExperiment);
-    (void)toleranceDefined; /* the step is a fixed integration scheme: no tolerance control */
-    (void)tolerance;
     if (!isfinite(startTime)) {
         RF_ERR("fmi2SetupExperiment", "startTime = %g is not finite", startTime);
         return fmi2Error;
@@ -485,13 +486,24 @@ fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean toleranceDefined, fm
         RF_ERR("fmi2SetupExperiment", "stopTime = %g is before startTime = %g", stopTime, startTime);
         return fmi2Error;
     }
+    /* the importer's tolerance is the error-controlled integrator's (a parameter the importer sets wins) */
+    tol_how = rf_core_tolerance(&S->d, toleranceDefined ? 1 : 0, tolerance, S->tol_set);
+    if (tol_how == 1) {
+        rf_log(S, fmi2OK, RF_LOG_EVENTS, "fmi2SetupExperiment", "tolerance %g: parameter %s set to it", tolerance,
+               rf_var_name(RF_ARRAY_P, rf_model.tol_p));
+    } else if (tol_how >= 2) {
+        rf_log(S, fmi2Warning, RF_LOG_WARNING, "fmi2SetupExperiment",
+               tol_how == 2 ? "tolerance %g is outside the range of parameter %s: set to %g"
+                            : "tolerance %g is not a relative tolerance in (0, 1): parameter %s keeps %g",
+               tolerance, rf_var_name(RF_ARRAY_P, rf_model.tol_p), S->d.p[rf_model.tol_p]);
+    }
     S->d.start_time = startTime;
     S->d.time = startTime;
     S->d.last_successful_time = startTime;
     S->d.stop_time_defined = stopTimeDefined ? 1 : 0;
     S->d.stop_time = stopTimeDefined ? stopTime : 0.0;
     rf_core_touch(&S->d);
-    return fmi2OK;
+    return tol_how >= 2 ? fmi2Warning : fmi2OK;
 }
 
 fmi2Status fmi2EnterInitializationMode(fmi2Component c) {
@@ -615,7 +627,10 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
         const rf_var_t *v = &rf_model.vars[vr[i]];
         switch (v->array) {
         case RF_ARRAY_U: S->d.u[v->index] = value[i]; break;
-        case RF_ARRAY_P: S->d.p[v->index] = value[i]; break;
+        case RF_ARRAY_P:
+            S->d.p[v->index] = value[i];
+            if (v->index == rf_model.tol_p) S->tol_set = 1;
+            break;
         default: S->d.x[v->index] = value[i]; break;
         }
         feeds_y |= rf_core_feeds_y(v->array, v->index);

@@ -133,6 +133,7 @@ typedef struct {
     fmi3LogMessageCallback logger;
     fmi3InstanceEnvironment environment;
     char *instance_name;
+    int tol_set; /* the importer set the tolerance parameter (rf_model.tol_p) itself: its tolerance does not */
 } rf_instance_t;
 
 static const char *rf_category_name(unsigned int bit) {
@@ -310,6 +311,7 @@ static void rf_from_fmi3_states(const double *in, double *vec) {
 static void rf_set_start_values(rf_instance_t *S, int fmu_type) {
     rf_core_start_values(&S->d, fmu_type);
     S->d.machine_state = RF_Instantiated;
+    S->tol_set = 0;
 }
 
 /* ------------------------------------------------------------------------------------ */
@@ -466,9 +468,8 @@ void fmi3FreeInstance(fmi3Instance instance) {
 
 fmi3Status fmi3EnterInitializationMode(fmi3Instance instance, fmi3Boolean toleranceDefined, fmi3Float64 tolerance,
                                        fmi3Float64 startTime, fmi3Boolean stopTimeDefined, fmi3Float64 stopTime) {
+    int tol_how;
     RF_BEGIN(fmi3EnterInitializationMode);
-    (void)toleranceDefined; /* fixed-step integration: no tolerance control */
-    (void)tolerance;
     if (!isfinite(startTime)) {
         RF_ERR("fmi3EnterInitializationMode", "startTime = %g is not finite", startTime);
         return fmi3Error;
@@ -476,6 +477,17 @@ fmi3Status fmi3EnterInitializationMode(fmi3Instance instance, fmi3Boolean tolera
     if (stopTimeDefined && !(stopTime >= startTime)) {
         RF_ERR("fmi3EnterInitializationMode", "stopTime = %g is before startTime = %g", stopTime, startTime);
         return fmi3Error;
+    }
+    /* the importer's tolerance is the error-controlled integrator's (a parameter the importer sets wins) */
+    tol_how = rf_core_tolerance(&S->d, toleranceDefined ? 1 : 0, tolerance, S->tol_set);
+    if (tol_how == 1) {
+        rf_log(S, fmi3OK, RF_LOG_EVENTS, "fmi3EnterInitializationMode", "tolerance %g: parameter %s set to it", tolerance,
+               rf_var_name(RF_ARRAY_P, rf_model.tol_p));
+    } else if (tol_how >= 2) {
+        rf_log(S, fmi3Warning, RF_LOG_WARNING, "fmi3EnterInitializationMode",
+               tol_how == 2 ? "tolerance %g is outside the range of parameter %s: set to %g"
+                            : "tolerance %g is not a relative tolerance in (0, 1): parameter %s keeps %g",
+               tolerance, rf_var_name(RF_ARRAY_P, rf_model.tol_p), S->d.p[rf_model.tol_p]);
     }
     S->d.start_time = startTime;
     S->d.time = startTime;
@@ -486,7 +498,7 @@ fmi3Status fmi3EnterInitializationMode(fmi3Instance instance, fmi3Boolean tolera
     S->d.x_dirty = 1;
     rf_core_touch(&S->d);
     rf_log(S, fmi3OK, RF_LOG_EVENTS, "fmi3EnterInitializationMode", "initializationMode at t = %.17g", S->d.time);
-    return fmi3OK;
+    return tol_how >= 2 ? fmi3Warning : fmi3OK;
 }
 
 fmi3Status fmi3ExitInitializationMode(fmi3Instance instance) {
@@ -643,6 +655,7 @@ fmi3Status fmi3SetFloat64(fmi3Instance instance, const fmi3ValueReference valueR
         for (j = 0; j < rf_size3(v); j++) {
             vec[rf_elem(v, j)] = values[k++];
             feeds_y |= rf_core_feeds_y(v->array, rf_elem(v, j));
+            if (v->array == RF_ARRAY_P && rf_elem(v, j) == rf_model.tol_p) S->tol_set = 1;
         }
     }
     if (nValueReferences > 0) {

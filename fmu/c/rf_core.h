@@ -195,6 +195,21 @@ RF_MAYBE_UNUSED static void rf_core_start_values(rf_data_t *d, int fmu_type) {
     d->xd_dirty = 1;
 }
 
+/* The tolerance an importer gives (fmi2SetupExperiment, fmi3EnterInitializationMode) sets the parameter
+ * rf_model.tol_p, the error-controlled integrator's relative tolerance, unless the importer has set that
+ * parameter itself (user_set).  Returns 0: nothing to do, 1: set, 2: set to the nearer end of the parameter's
+ * declared range, 3: not a relative tolerance (not in (0, 1)), the parameter unchanged. */
+RF_MAYBE_UNUSED static int rf_core_tolerance(rf_data_t *d, int defined, double tol, int user_set) {
+    if (!defined || rf_model.tol_p < 0 || user_set) return 0;
+    if (!(isfinite(tol) && tol > 0.0 && tol < 1.0)) return 3;
+    if (tol < rf_model.tol_min || tol > rf_model.tol_max) {
+        d->p[rf_model.tol_p] = tol < rf_model.tol_min ? rf_model.tol_min : rf_model.tol_max;
+        return 2;
+    }
+    d->p[rf_model.tol_p] = tol;
+    return 1;
+}
+
 /* inputs changed; feeds_y = 0 if no output depends on any of them (no direct feedthrough, the
  * ModelStructure's dependencies): the outputs computed before stay valid, bit for bit */
 RF_MAYBE_UNUSED static void rf_core_touch_inputs(rf_data_t *d, int feeds_y) {

@@ -113,6 +113,9 @@ typedef struct {
     int sz_arg, sz_res, sz_iw, sz_w; /* CasADi work sizes (max over the functions) */
     int has_output_step;          /* 1 if output_step computes output and step together */
     int step_uses_time;           /* 0 if step's result is known not to depend on t */
+    int tol_p;                    /* index in p of the parameter that an importer's tolerance sets (the error-
+                                     controlled integrator's rtol), -1 if none */
+    double tol_min, tol_max;      /* that parameter's declared range */
     const rf_var_t *vars;         /* [nvars] FMI 2.0 value-reference table */
     const rf_var3_t *vars3;       /* [nvars3] FMI 3.0 value-reference table */
     const double *u_start;        /* [nu] */
