@@ -687,9 +687,10 @@ def compose(nodes: list, lin: dict, links: list, ordering: str) -> Composed:
 
 def _diag_tol(d0: float, rtol: float) -> float:
     """How far a diagonal entry may be from d0 and still count as equal: rtol of d0's distance from 1 (a step
-    map's diagonal is 1 - h rate + ...: rtol of the rate, however small the step), at least 1e-11 (finite-
-    difference rounding)."""
-    return max(1e-11 * max(1.0, abs(d0)), rtol * abs(1.0 - d0))
+    map's diagonal is 1 - h rate + ...: rtol of the rate, however small the step), at most 1e-6 and at least
+    1e-11 (finite-difference rounding), relative to max(1, |d0|)."""
+    scale = max(1.0, abs(d0))
+    return max(1e-11 * scale, min(1e-6 * scale, rtol * abs(1.0 - d0)))
 
 
 def _scalar_groups(M: np.ndarray, min_size: int = 24, rtol: float = 1e-3) -> list:
