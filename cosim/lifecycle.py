@@ -195,6 +195,38 @@ def guard(exits: bool = False):
         g.uninstall()
 
 
+@contextlib.contextmanager
+def stops_like_ctrl_c():
+    """For a command whose Ctrl-C handling is its KeyboardInterrupt path (robofmu sweep: the finished runs are
+    written, the workers stopped): SIGTERM and SIGHUP raise Stopped (a KeyboardInterrupt naming the signal) in
+    the main thread, once; a later one is ignored while that path runs.  Nothing is forwarded (the command
+    stops its own processes).  A signal ignored on entry stays ignored; a forked process that inherits the
+    handler ends as the default action would."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pid, seen, old = os.getpid(), [], {}
+
+    def handler(signum, frame):
+        if os.getpid() != pid:
+            os._exit(exit_code(signum))
+        if seen:
+            return
+        seen.append(signum)
+        raise Stopped(signum)
+
+    for s in SIGNALS:
+        if s == signal.SIGINT or signal.getsignal(s) == signal.SIG_IGN:
+            continue
+        old[s] = signal.getsignal(s)
+        signal.signal(s, handler)
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h if h is not None else signal.SIG_DFL)
+
+
 # ---------------------------------------------------------------------------------------------
 # child processes
 

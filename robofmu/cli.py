@@ -75,6 +75,12 @@ def _parse_sets(items) -> dict:
 
 
 def _cmd_reference(args) -> int:
+    """The reference stops at a signal like a run does: SIGINT, SIGTERM or SIGHUP during CVODES ends the running
+    10 s piece, writes what was computed marked interrupted (summary "signal") and exits 128 + the signal
+    (after Ctrl-C the figures of the partial results are still drawn)."""
+    import signal
+
+    from .cosim.lifecycle import exit_code, signal_name
     from .robots.config import load_config
     from .robots.reference import (closed_loop_signals, metric_windows, paper_loop, simulate_cvodes, simulate_rk4,
                                     summary_metrics, write_results)
@@ -88,7 +94,7 @@ def _cmd_reference(args) -> int:
     cfg = load_config(args.config)
     check_out_dir(args.out)
     kinds = args.controller or ["proposed", "comparison"]
-    runs, summaries = {}, {}
+    runs, summaries, stopped = {}, {}, None
     for kind in kinds:
         cl = paper_loop(cfg, kind)
         t0 = time.perf_counter()
@@ -101,6 +107,8 @@ def _cmd_reference(args) -> int:
         summ = summary_metrics(sig, windows=metric_windows(0.0, args.t_end))
         summ.update({"controller": kind, "method": traj.method, "wall_seconds": wall, "stats": traj.stats,
                      "complete": traj.complete, "message": traj.message})
+        if traj.signal is not None:
+            summ["signal"] = signal_name(traj.signal)
         out = args.out if len(kinds) == 1 else os.path.join(args.out, kind)
         write_results(out, sig, summ)
         runs[kind], summaries[kind] = sig, summ
@@ -110,11 +118,14 @@ def _cmd_reference(args) -> int:
             print(f"robofmu reference: {kind}: {traj.message} (partial results written, marked incomplete)",
                   file=sys.stderr)
         if traj.message.startswith("interrupted"):
+            stopped = traj.signal
             break
+    if stopped is not None and stopped != signal.SIGINT:
+        return exit_code(stopped)  # SIGTERM, SIGHUP: the partial results are written; no figures, end now
     if not args.no_plots and runs:
         paths = paper_figures(runs, args.out)
         _Out.info(f"figures: {len(paths)} PNG in {args.out}")
-    if any(s["message"].startswith("interrupted") for s in summaries.values()):
+    if stopped is not None:
         return EXIT_INTERRUPTED
     return EXIT_OK if all(s["complete"] for s in summaries.values()) else EXIT_INCOMPLETE
 
@@ -274,9 +285,12 @@ def _cmd_export_ssp(args) -> int:
 
 
 def _cmd_sweep(args) -> int:
+    from .cosim.lifecycle import stops_like_ctrl_c
     from .cosim.sweep import run_sweep
 
-    rows = run_sweep(args.sweep, args.out, workers=args.workers, scheduler=args.scheduler, progress=_Out.level >= 1)
+    with stops_like_ctrl_c():  # SIGTERM, SIGHUP: the finished runs kept as after Ctrl-C, exit 143, 129
+        rows = run_sweep(args.sweep, args.out, workers=args.workers, scheduler=args.scheduler,
+                         progress=_Out.level >= 1)
     counts = {}
     for r in rows:
         counts[r["status"]] = counts.get(r["status"], 0) + 1

@@ -108,6 +108,7 @@ class Trajectory:
     stats: dict = field(default_factory=dict)
     complete: bool = True
     message: str = ""
+    signal: int | None = None  # the signal that stopped the run (message "interrupted ..."), if one did
     effort: np.ndarray | None = None  # (K, n): int_t0^t tau^2 dt at every output time (CVODES quadrature)
     peak: dict | None = None  # the torque's peak over a window, from a fine pass (simulate_cvodes)
 
@@ -126,33 +127,46 @@ def output_grid(t_end: float, dt_out: float) -> np.ndarray:
 
 
 class _SigintSeen:
-    """Ctrl-C during CVODES: the first one is recorded and honoured at the end of the running piece (about
-    1.5 s of CPU for 10 s of the paper loop); raising it inside CasADi would surface as a solver failure
-    (CV_RHSFUNC_FAIL) or a SystemError from CasADi's C++ layer.  A second Ctrl-C raises at once.  Main
-    thread only (elsewhere Python allows no handler, and Ctrl-C keeps Python's default)."""
+    """A stop signal during CVODES: Ctrl-C (SIGINT), SIGTERM (a scheduler) or SIGHUP (the terminal went away).
+    The first one is recorded (`signum`) and honoured at the end of the running piece (about 1.5 s of CPU for
+    10 s of the paper loop); raising it inside CasADi would surface as a solver failure (CV_RHSFUNC_FAIL) or a
+    SystemError from CasADi's C++ layer.  A second signal raises at once.  A signal ignored when this is entered
+    (SIGINT of a job started with `&`, SIGHUP under nohup) stays ignored.  Main thread only (elsewhere Python
+    allows no handler, and the signals keep their handlers)."""
+
+    NAMES = ("SIGINT", "SIGTERM", "SIGHUP")
 
     def __enter__(self):
         import signal
         import threading
 
-        self.seen, self.old = False, None
+        self.seen, self.signum, self.old = False, None, {}
         if threading.current_thread() is threading.main_thread():
-            self.old = signal.getsignal(signal.SIGINT)
-
-            def on_sigint(signum, frame):
+            def on_signal(signum, frame):
                 if self.seen:
                     signal.default_int_handler(signum, frame)
-                self.seen = True
+                self.seen, self.signum = True, signum
 
-            signal.signal(signal.SIGINT, on_sigint)
+            for name in self.NAMES:
+                sig = getattr(signal, name, None)
+                if sig is None or signal.getsignal(sig) is signal.SIG_IGN:
+                    continue
+                self.old[sig] = signal.getsignal(sig)
+                signal.signal(sig, on_signal)
         return self
 
     def __exit__(self, *exc):
         import signal
 
-        if self.old is not None:
-            signal.signal(signal.SIGINT, self.old)
+        for sig, old in self.old.items():
+            signal.signal(sig, old)
         return False
+
+    def what(self) -> str:
+        """How the message names the signal: "Ctrl-C" for SIGINT (or a KeyboardInterrupt), else its name."""
+        import signal
+
+        return "Ctrl-C" if self.signum in (None, signal.SIGINT) else signal.Signals(self.signum).name
 
 
 def _tau_rows(cl: ClosedLoop) -> list[int]:
@@ -211,16 +225,20 @@ def simulate_cvodes(cl: ClosedLoop, t_end: float = 40.0, dt_out: float = 1e-3, r
                 if sigint.seen:
                     raise KeyboardInterrupt
     except KeyboardInterrupt:
-        complete, message = False, f"interrupted (Ctrl-C) at t = {grid[done]:g} s"
+        complete, message = False, f"interrupted ({sigint.what()}) at t = {grid[done]:g} s"
     except Exception as e:  # the solver gave up (too many steps, convergence failures), or a 2nd Ctrl-C in CasADi
         if sigint.seen:
-            complete, message = False, f"interrupted (Ctrl-C) at t = {grid[done]:g} s"
+            complete, message = False, f"interrupted ({sigint.what()}) at t = {grid[done]:g} s"
         elif isinstance(e, RuntimeError):
             complete, message = False, f"CVODES failed after t = {grid[done]:g} s: {str(e).splitlines()[-1][:200]}"
         else:
             raise
     Xs = np.vstack(rows)
     tr = Trajectory(grid[: Xs.shape[0]], Xs, f"cvodes(rtol={rtol:g}, atol={atol:g})", stats, complete, message)
+    if message.startswith("interrupted"):
+        import signal
+
+        tr.signal = int(sigint.signum or signal.SIGINT)
     if "quad" in dae:
         tr.effort = np.vstack(qrows)[: Xs.shape[0]]
     if isinstance(peak_window, str) and peak_window == "auto":

@@ -93,7 +93,11 @@ def test_ctrl_c_during_a_cold_build_is_one_line_and_leaves_only_whole_files(tmp_
     assert not (tmp_path / "out" / "results.parquet").exists()
 
 
-def test_ctrl_c_during_reference_keeps_what_was_computed(tmp_path):
+@pytest.mark.parametrize("how", ["ctrl-c", "sigterm"])
+def test_ctrl_c_during_reference_keeps_what_was_computed(tmp_path, how):
+    """Ctrl-C as a terminal sends it (the process group) and SIGTERM as a scheduler does (the process alone):
+    the reference stops at the end of its running CVODES piece, writes what it computed marked interrupted
+    with the signal, and exits 130 or 143."""
     out = tmp_path / "ref"
     p = subprocess.Popen([sys.executable, "-m", "robofmu.cli", "reference", "--controller", "proposed",
                           "--out", str(out), "--no-plots", "--t-end", "400"], stdout=subprocess.PIPE,
@@ -101,14 +105,21 @@ def test_ctrl_c_during_reference_keeps_what_was_computed(tmp_path):
     # building the loop takes a few seconds, then CVODES works through 10 s pieces (about 1.5 s each):
     # 400 s last a minute, so the interrupt lands inside the integration (at about t = 20-40 s)
     time.sleep(8.0)
-    os.killpg(p.pid, signal.SIGINT)
+    if how == "ctrl-c":
+        os.killpg(p.pid, signal.SIGINT)
+    else:
+        os.kill(p.pid, signal.SIGTERM)
     stdout, stderr = p.communicate(timeout=120)
-    assert p.returncode == 130, (p.returncode, stdout, stderr[-2000:])
+    want = 130 if how == "ctrl-c" else 143
+    assert p.returncode == want, (p.returncode, stdout, stderr[-2000:])
     assert "Traceback" not in stderr
     lines = (out / "results.csv").read_text().splitlines()
     assert lines[0].startswith("# status: interrupted")
     s = json.loads((out / "summary.json").read_text())
     assert s["status"] == "interrupted" and not s["complete"]
+    assert len(lines) > 1000  # the pieces integrated before the signal (10 s each, 1 ms rows)
+    if how == "sigterm":
+        assert s["signal"] == "SIGTERM" and "interrupted (SIGTERM)" in s["message"]
 
 
 def _corrupt(src, dst, how):

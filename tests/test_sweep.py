@@ -434,6 +434,27 @@ def test_local_cluster_survives_its_workers_and_ctrl_c_keeps_finished_runs(tmp_p
             assert r["wall_s"] == done[r["id"]]["wall_s"]
 
 
+def test_sigterm_to_the_client_keeps_finished_runs(tmp_path, cache):
+    """SIGTERM as a scheduler sends it (the client process alone): the sweep ends as after Ctrl-C, the finished
+    runs in the table and the rest pending, the workers stopped, exit 143 and one line naming the signal."""
+    import psutil
+
+    sw = _sweep_file(tmp_path, SLOW)
+    out = str(tmp_path / "out")
+    p = _cli(["sweep", sw, "--out", out, "--workers", "2"], cache, start_new_session=True)
+    _wait_rows(out, 1, p)
+    kids = psutil.Process(p.pid).children(recursive=True)
+    os.kill(p.pid, signal.SIGTERM)
+    so, se = p.communicate(timeout=120)
+    assert p.returncode == 143, se
+    assert "Traceback" not in se and "Error" not in se, se
+    assert se.strip().splitlines()[-1] == "robofmu sweep: interrupted by SIGTERM", se
+    rows = read_table(os.path.join(out, "sweep.csv"))
+    assert 1 <= sum(r["status"] == "ok" for r in rows) < 8 and {r["status"] for r in rows} == {"ok", "pending"}, rows
+    _, alive = psutil.wait_procs(kids, timeout=10)
+    assert not alive, alive
+
+
 def test_lost_scheduler_keeps_the_table_and_a_rerun_resumes(cluster, tmp_path, cache):
     sw = _sweep_file(tmp_path, SLOW)
     out = str(tmp_path / "out")
