@@ -198,9 +198,12 @@ def guard(exits: bool = False):
 @contextlib.contextmanager
 def stops_like_ctrl_c():
     """For a command whose Ctrl-C handling is its KeyboardInterrupt path (robofmu sweep: the finished runs are
-    written, the workers stopped): SIGTERM and SIGHUP raise Stopped (a KeyboardInterrupt naming the signal) in
-    the main thread, once; a later one is ignored while that path runs.  Nothing is forwarded (the command
-    stops its own processes).  A signal ignored on entry stays ignored; a forked process that inherits the
+    written, the workers stopped; robofmu build: whole FMUs only): SIGTERM or SIGHUP to this process alone (a
+    batch scheduler, a closed terminal) does what a terminal's Ctrl-C to the whole group does.  Every
+    descendant process gets SIGINT (pool workers and their compilers stop; processes that ignore SIGINT, as
+    the sweep's local workers do, go on until the command stops them), and Stopped (a KeyboardInterrupt
+    naming the signal, which sets the exit code) is raised in the main thread; a later signal is ignored
+    while that path runs.  A signal ignored on entry stays ignored; a forked process that inherits the
     handler ends as the default action would."""
     if threading.current_thread() is not threading.main_thread():
         yield
@@ -213,6 +216,7 @@ def stops_like_ctrl_c():
         if seen:
             return
         seen.append(signum)
+        forward(signal.SIGINT)
         raise Stopped(signum)
 
     for s in SIGNALS:

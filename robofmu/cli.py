@@ -150,8 +150,11 @@ def _cmd_build(args) -> int:
     robot = ({"urdf": args.urdf, "joints": args.joints.split(",") if args.joints else None, "tip": args.tip,
               "base": args.base, "strict_inertia": True if args.strict_inertia else None}
              if (args.urdf or args.joints or args.tip or args.base or args.strict_inertia) else None)
-    results = build_all(args.out, config_path=args.config, step_size=args.step, robot=robot,
-                        log=lambda m: _Out.info(f"robofmu build: {m}"), platforms=args.platforms, **kw)
+    from .cosim.lifecycle import stops_like_ctrl_c
+
+    with stops_like_ctrl_c():  # SIGTERM, SIGHUP: stop as at Ctrl-C (whole FMUs only), exit 143, 129
+        results = build_all(args.out, config_path=args.config, step_size=args.step, robot=robot,
+                            log=lambda m: _Out.info(f"robofmu build: {m}"), platforms=args.platforms, **kw)
     _Out.info(format_build(results, time.perf_counter() - t0))
     import json
 

@@ -93,6 +93,36 @@ def test_ctrl_c_during_a_cold_build_is_one_line_and_leaves_only_whole_files(tmp_
     assert not (tmp_path / "out" / "results.parquet").exists()
 
 
+def test_sigterm_to_robofmu_build_stops_it_as_ctrl_c_does(tmp_path):
+    """SIGTERM to the `robofmu build` process alone (a batch scheduler) while its two workers build: its pool
+    workers and compilers get what a terminal's Ctrl-C gives them, so it ends within seconds, exit 143, one
+    line, no traceback, whole FMUs only, no process left."""
+    import psutil
+
+    out, cache = tmp_path / "out", tmp_path / "fmus"
+    p = subprocess.Popen([sys.executable, "-m", "robofmu.cli", "build", "--out", str(out)], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, start_new_session=True,
+                         env={**os.environ, "ROBOFMU_CACHE": str(cache)})
+    deadline = time.time() + 120
+    while time.time() < deadline and not (tmp_path / "objects").exists():  # the pool has started working
+        time.sleep(0.05)
+    time.sleep(1.0)
+    kids = psutil.Process(p.pid).children(recursive=True)
+    assert kids, "the build has no worker processes yet"
+    os.kill(p.pid, signal.SIGTERM)
+    t = time.time()
+    stdout, stderr = p.communicate(timeout=120)
+    assert p.returncode == 143, (p.returncode, stderr[-2000:])
+    assert time.time() - t < 10
+    assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr, stderr[-3000:]
+    assert stderr.strip().splitlines()[-1] == "robofmu build: interrupted by SIGTERM", stderr[-2000:]
+    files = [os.path.join(d, f) for root in (out, cache) for d, _, fs in os.walk(root) for f in fs]
+    assert all(zipfile.is_zipfile(f) for f in files if f.endswith(".fmu"))
+    assert not [f for f in files if f.endswith(".part")] and not (out / "build.json").exists()
+    _, alive = psutil.wait_procs(kids, timeout=10)
+    assert not alive, alive
+
+
 @pytest.mark.parametrize("how", ["ctrl-c", "sigterm"])
 def test_ctrl_c_during_reference_keeps_what_was_computed(tmp_path, how):
     """Ctrl-C as a terminal sends it (the process group) and SIGTERM as a scheduler does (the process alone):
