@@ -77,7 +77,15 @@ def _parse_sets(items) -> dict:
 def _cmd_reference(args) -> int:
     """The reference stops at a signal like a run does: SIGINT, SIGTERM or SIGHUP during CVODES ends the running
     10 s piece, writes what was computed marked interrupted (summary "signal") and exits 128 + the signal
-    (after Ctrl-C the figures of the partial results are still drawn)."""
+    (after Ctrl-C the figures of the partial results are still drawn); before or after the integration
+    SIGTERM and SIGHUP stop it as Ctrl-C does."""
+    from .cosim.lifecycle import stops_like_ctrl_c
+
+    with stops_like_ctrl_c():
+        return _reference(args)
+
+
+def _reference(args) -> int:
     import signal
 
     from .cosim.lifecycle import exit_code, signal_name
