@@ -243,12 +243,21 @@ def run_graph(sc, cache_dir: str | None = None, exchanges: bool = False) -> dict
 
 
 DIGITAL_SCENARIO = REPO / "scenarios" / "paper.toml"
-PAPER_LC = (0.35, 0.31)  # the paper arm's link lengths l_i (robots/arm.py); lc_i = fraction x l_i
+
+
+def _lengths() -> tuple:
+    """The paper arm's link lengths l_i (robots/arm.py); lc_i = fraction x l_i.  An absolute import: the module
+    is also run as a model file (effort_meter), outside its package, and RUNS calls this when it loads."""
+    from robofmu.robots.arm import paper_arm
+
+    return tuple(float(link.length) for link in paper_arm().links)
+
+
 LC_FRACTIONS = (0.25, 0.5, 0.75, 1.0)
 
 
 def _lc(fraction: float) -> dict:
-    return {"arm": {"preset": "paper_2link", "lc": [fraction * x for x in PAPER_LC]}}
+    return {"arm": {"preset": "paper_2link", "lc": [fraction * x for x in _lengths()]}}
 
 
 # The runs the claims need: name -> (what it is, keyword arguments of paper_graph; "exchanges": run_graph's
@@ -466,7 +475,9 @@ def weights_digital_against_continuous(R) -> dict:
                "int_z2_0_0.1s_1kHz": np.trapezoid(sd["z2"][:e], t[:e], axis=0),
                "int_z2_0_0.1s_continuous": np.trapezoid(sn["z2"][:e], t[:e], axis=0)}
         if c == "proposed":
-            rate = 0.1 * 0.2  # gamma sigma of the paper's adaptive law
+            from .controllers import PAPER as LAW
+
+            rate = LAW["gamma"] * LAW["sigma"]  # gamma sigma of the paper's adaptive law (18)
             scaled = [np.max(window(t, dW, a, a + 5.0), 0) * math.exp(rate * (a + 2.5)) for a in np.arange(5.0, 40.0, 5.0)]
             row["max_difference_per_5s_times_exp_gamma_sigma_t"] = {"min": np.min(scaled, 0), "max": np.max(scaled, 0)}
         out[c] = row
@@ -571,7 +582,7 @@ def check_paper_numbers(R):
         run = R["nominal"] if f == 0.5 else R.get(f"lc_{f:g}")
         if run is None:
             continue
-        row = {"lc": [f * x for x in PAPER_LC]}
+        row = {"lc": [f * x for x in _lengths()]}
         for c in ("proposed", "comparison"):
             m = run[c]["metrics"]["max_abs_z1_ss"]
             row[c] = {"max_abs_z1_30_40s": m, "relative_to_lc_half": np.divide(m, R["nominal"][c]["metrics"]["max_abs_z1_ss"])}
