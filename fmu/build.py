@@ -49,6 +49,7 @@ from dataclasses import dataclass, field
 from ..codegen.block import Block
 from ..codegen.cgen import generate_c
 from ..codegen.errors import RobofmuError
+from ..codegen.pool import temporary
 from . import docs, glue
 from .platforms import (Platform, PlatformError, compiler_command, compiler_identity,
                         host_platform_name, resolve_platforms)
@@ -203,22 +204,23 @@ def wrapper_object(fmi_version: int = 2, extra_cflags: list[str] | None = None,
         if not (os.path.isfile(obj) and os.path.isfile(log)):
             fd, tmp = tempfile.mkstemp(dir=d, suffix=".o.part")
             os.close(fd)
-            try:
-                cmd = [*cc, *flags, "-I", cdir, "-I", hdir, "-c", os.path.join(cdir, WRAPPERS[fmi_version]),
-                       "-o", tmp]
+            with temporary(tmp), temporary(log + ".part"):  # removed if a quiet worker is stopped
                 try:
-                    r = _run(cmd, d)
-                except FileNotFoundError as e:
-                    raise FmuBuildError(f"C compiler {cc[0]!r} not found ({_cc_hint(platform)})") from e
-                if r.returncode != 0:
-                    raise _compile_error(cmd, r)
-                with open(log + ".part", "w", encoding="utf-8") as fh:
-                    fh.write(r.stderr)
-                os.replace(tmp, obj)
-                os.replace(log + ".part", log)
-            finally:
-                if os.path.exists(tmp):
-                    os.unlink(tmp)
+                    cmd = [*cc, *flags, "-I", cdir, "-I", hdir, "-c", os.path.join(cdir, WRAPPERS[fmi_version]),
+                           "-o", tmp]
+                    try:
+                        r = _run(cmd, d)
+                    except FileNotFoundError as e:
+                        raise FmuBuildError(f"C compiler {cc[0]!r} not found ({_cc_hint(platform)})") from e
+                    if r.returncode != 0:
+                        raise _compile_error(cmd, r)
+                    with open(log + ".part", "w", encoding="utf-8") as fh:
+                        fh.write(r.stderr)
+                    os.replace(tmp, obj)
+                    os.replace(log + ".part", log)
+                finally:
+                    if os.path.exists(tmp):
+                        os.unlink(tmp)
     with open(log, encoding="utf-8") as fh:
         return obj, fh.read()
 
@@ -335,9 +337,10 @@ def _write_zip_atomically(root: str, fmu_path: str, prefix: str) -> None:
     fd, tmp_zip = tempfile.mkstemp(prefix=f".{prefix}_", suffix=".fmu.part", dir=os.path.dirname(fmu_path))
     os.close(fd)
     try:
-        _zip_tree(root, tmp_zip)
-        os.chmod(tmp_zip, 0o644)  # mkstemp creates 0600; an FMU is a shareable artifact
-        os.replace(tmp_zip, fmu_path)
+        with temporary(tmp_zip):  # removed if a quiet worker is stopped (codegen/pool.py)
+            _zip_tree(root, tmp_zip)
+            os.chmod(tmp_zip, 0o644)  # mkstemp creates 0600; an FMU is a shareable artifact
+            os.replace(tmp_zip, fmu_path)
     except BaseException:
         if os.path.exists(tmp_zip):
             os.unlink(tmp_zip)
@@ -579,11 +582,12 @@ def set_default_experiment(fmu_path: str, start_time: float | None = None, stop_
     fd, tmp_zip = tempfile.mkstemp(prefix=".de_", suffix=".fmu.part", dir=os.path.dirname(fmu_path))
     os.close(fd)
     try:
-        with zipfile.ZipFile(tmp_zip, "w", zipfile.ZIP_DEFLATED) as out:
-            for info, _ in entries:
-                out.writestr(info, data[info.filename])
-        os.chmod(tmp_zip, 0o644)
-        os.replace(tmp_zip, fmu_path)
+        with temporary(tmp_zip):
+            with zipfile.ZipFile(tmp_zip, "w", zipfile.ZIP_DEFLATED) as out:
+                for info, _ in entries:
+                    out.writestr(info, data[info.filename])
+            os.chmod(tmp_zip, 0o644)
+            os.replace(tmp_zip, fmu_path)
     except BaseException:
         if os.path.exists(tmp_zip):
             os.unlink(tmp_zip)

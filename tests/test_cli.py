@@ -93,6 +93,30 @@ def test_ctrl_c_during_a_cold_build_is_one_line_and_leaves_only_whole_files(tmp_
     assert not (tmp_path / "out" / "results.parquet").exists()
 
 
+def test_a_stopped_quiet_worker_removes_its_temporaries_and_never_cuts_a_result_short(tmp_path):
+    """codegen/pool.py: SIGINT in a pool worker ends it at once (status 130) and removes the temporary files it
+    was writing; while it writes a result to the parent (concurrent.futures' _sendback_result) it finishes
+    that first (a message cut short would leave the parent's reader waiting for ever) and ends 0.2 s later."""
+    part = tmp_path / "x.fmu.part"
+    busy = ("import sys\nfrom robofmu.codegen import pool\n"
+            f"open({str(part)!r}, 'w').close()\n"
+            f"with pool.temporary({str(part)!r}):\n"
+            "    pool._stop(2, sys._getframe())\n"
+            "    print('not stopped')\n")
+    r = subprocess.run([sys.executable, "-c", busy], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 130 and r.stdout == "" and not part.exists(), (r.returncode, r.stdout, r.stderr)
+    sending = ("import sys, time\nfrom robofmu.codegen import pool\n"
+               "def _sendback_result():\n"
+               "    pool._stop(2, sys._getframe())\n"
+               "    print('sent', flush=True)\n"
+               "    time.sleep(30)\n"
+               "_sendback_result()\n")
+    t = time.time()
+    r = subprocess.run([sys.executable, "-c", sending], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 130 and r.stdout == "sent\n", (r.returncode, r.stdout, r.stderr)
+    assert time.time() - t < 20
+
+
 def test_sigterm_to_robofmu_build_stops_it_as_ctrl_c_does(tmp_path):
     """SIGTERM to the `robofmu build` process alone (a batch scheduler) while its two workers build: its pool
     workers and compilers get what a terminal's Ctrl-C gives them, so it ends within seconds, exit 143, one
