@@ -1104,13 +1104,7 @@ class _Search:
                         lo = hi / f
                     else:
                         hi, f = hi / f, f * f
-            while (hi - lo) / lo > tol:
-                mid = math.sqrt(lo * hi)
-                if self.stable(mid):
-                    lo = mid
-                else:
-                    hi = mid
-            return float(lo)
+            return self._bisect(lo, hi, tol)
         h = min(h0, h_max)
         if self.stable(h):
             lo, hi = h, None
@@ -1130,6 +1124,10 @@ class _Search:
                     lo = hi / 2
                 else:
                     hi /= 2
+        return self._bisect(lo, hi, tol)
+
+    def _bisect(self, lo: float, hi: float, tol: float) -> float:
+        """The largest stable step in [lo, hi] (lo stable, hi not) to `tol`, bisecting in log h."""
         while (hi - lo) / lo > tol:
             mid = math.sqrt(lo * hi)
             if self.stable(mid):
@@ -1324,7 +1322,8 @@ def cached(what: dict, compute=None):
     """compute() once per `what` (the JSON cache beside the FMU cache: .../analysis/<key>.json); without
     compute, the cached result or None."""
     import json
-    import tempfile
+
+    from .results import atomic_write
 
     path = _cache_path(what)
     try:
@@ -1337,11 +1336,8 @@ def cached(what: dict, compute=None):
     out = compute()
     try:
         os.makedirs(os.path.dirname(path), exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), suffix=".part")
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(out, fh, default=float)
-        os.replace(tmp, path)
-    except OSError:
+        atomic_write(path, lambda fh: json.dump(out, fh, default=float))
+    except OSError:  # a read-only cache: computed again next time
         pass
     return out
 

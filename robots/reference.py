@@ -12,7 +12,6 @@ import csv
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -561,16 +560,9 @@ def _write_csv(fh, cols, table, status="complete"):
 
 
 def _atomic_write(path, writer):
-    d = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=os.path.basename(path))
-    try:
-        with os.fdopen(fd, "w", newline="") as fh:
-            writer(fh)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    from ..cosim.results import atomic_write
+
+    atomic_write(path, writer)
 
 
 def read_results(path: str) -> dict[str, np.ndarray]:

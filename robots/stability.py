@@ -84,16 +84,14 @@ def cached_report(build: dict, fmi: int = 2) -> dict | None:
 
 def _store(build: dict, fmi: int, report: dict) -> None:
     import json
-    import tempfile
+
+    from ..cosim.results import atomic_write
 
     path = _cache_path(build, fmi)
     try:
         os.makedirs(os.path.dirname(path), exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), suffix=".part")
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(report, fh, default=float)
-        os.replace(tmp, path)
-    except OSError:
+        atomic_write(path, lambda fh: json.dump(report, fh, default=float))
+    except OSError:  # a read-only cache: analysed again next time
         pass
 
 
